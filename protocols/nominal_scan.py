@@ -1,11 +1,14 @@
 """nominal_scan: the object's full undeformed cloud, required once per object before training.
 
 As in the paper, the arm holds the tool in free space in front of the camera and turns it: at every view
-(tilt x yaw) the tool is scanned, the cloud registered into the wrist frame with the camera extrinsics and
-the arm pose, and segmented; the views are merged and voxel-downsampled into one cloud with outward normals
-(each view's normals point to the camera, which is outside the tool). The episode records one step per view
-and the merged cloud; its normalization (one scale and offset per object, so the nominal shape fits the
-2x2x2 box with room for deformation) is computed from it and recorded with it.
+(roll x tilt x yaw) the tool is scanned, the cloud registered into the wrist frame with the camera
+extrinsics and the arm pose, and segmented; the views are merged and voxel-downsampled into one cloud with
+outward normals (each view's normals point to the camera, which is outside the tool). Turning about the
+vertical (yaw) keeps the same face of a tilted blade towards a camera above it; the roll of pi about the
+tool axis shows the other face, without which that face would be missing from the nominal cloud. The
+episode records one step per view and the merged cloud; its normalization (one scale and offset per
+object, so the nominal shape fits the 2x2x2 box with room for deformation) is computed from it and
+recorded with it.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from protocols.base import EpisodeContext, EpisodeOutcome, Protocol, measure_ste
 @dataclass(frozen=True)
 class NominalScanParams:
     view_position: tuple[float, float, float] = (0.5, 0.0, 0.40)
-    view_yaws: tuple[float, ...] = (0.0, 0.785, 1.571, 2.356, 3.142, 3.927, 4.712, 5.498)
+    view_yaws: tuple[float, ...] = (0.0, 1.571, 3.142, 4.712)
     view_tilts: tuple[float, ...] = (0.6, 1.2)
+    view_rolls: tuple[float, ...] = (0.0, 3.142)
     speed_m_s: float = 0.1
     angular_speed_rad_s: float = 0.8
     settle_s: float = 0.05
@@ -31,8 +35,8 @@ class NominalScanParams:
     episodes: int = 1
 
     def __post_init__(self) -> None:
-        if not self.view_yaws or not self.view_tilts:
-            raise ValueError("nominal_scan needs at least one view yaw and one view tilt")
+        if not self.view_yaws or not self.view_tilts or not self.view_rolls:
+            raise ValueError("nominal_scan needs at least one view yaw, one view tilt and one view roll")
 
 
 class NominalScan(Protocol):
@@ -45,12 +49,13 @@ class NominalScan(Protocol):
 
         p = self.params
         poses = []
-        for tilt in p.view_tilts:
-            for yaw in p.view_yaws:
-                T = np.eye(4)
-                T[:3, :3] = press_orientation(tilt_rad=tilt, yaw_rad=yaw)
-                T[:3, 3] = p.view_position
-                poses.append(T)
+        for roll in p.view_rolls:
+            for tilt in p.view_tilts:
+                for yaw in p.view_yaws:
+                    T = np.eye(4)
+                    T[:3, :3] = press_orientation(tilt_rad=tilt, roll_rad=roll, yaw_rad=yaw)
+                    T[:3, 3] = p.view_position
+                    poses.append(T)
         return poses
 
     def run_episode(self, ctx: EpisodeContext) -> EpisodeOutcome:
@@ -84,13 +89,12 @@ class NominalScan(Protocol):
         return out
 
     def merged(self) -> tuple[np.ndarray, np.ndarray]:
-        """All views merged and voxel-downsampled: ``(points, normals)`` in the wrist frame."""
-        import open3d as o3d
+        """All views merged and voxel-downsampled per normal direction, so both faces of a thin blade stay
+        (:func:`rig.processing.downsample_by_side`): ``(points, normals)`` in the wrist frame."""
+        from rig.processing import downsample_by_side
 
-        pcd = o3d.geometry.PointCloud()
-        pcd.points = o3d.utility.Vector3dVector(np.concatenate(self.views).astype(np.float64))
-        pcd.normals = o3d.utility.Vector3dVector(np.concatenate(self.view_normals).astype(np.float64))
-        down = pcd.voxel_down_sample(self.params.voxel_m)
-        normals = np.asarray(down.normals)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        return np.asarray(down.points), normals
+        pts = np.concatenate(self.views).astype(np.float64)
+        nrm = np.concatenate(self.view_normals).astype(np.float64).reshape(-1, 3)
+        ok = np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1)
+        nrm = nrm[ok] / np.maximum(np.linalg.norm(nrm[ok], axis=1, keepdims=True), 1e-12)
+        return downsample_by_side(pts[ok], nrm, self.params.voxel_m)

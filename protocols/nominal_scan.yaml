@@ -4,9 +4,11 @@
 
 # Wrist position where the tool is shown to the camera (base frame, m), high above the table.
 view_position: [0.5, 0.0, 0.40]
-# Views: yaw angles of the tool about the vertical (rad) at each of the tilts (rad from pointing down).
-view_yaws: [0.0, 0.785, 1.571, 2.356, 3.142, 3.927, 4.712, 5.498]
+# Views: yaw angles of the tool about the vertical (rad) at each of the tilts (rad from pointing down), at
+# each roll about the tool axis (rad; pi shows the blade's other face to the camera).
+view_yaws: [0.0, 1.571, 3.142, 4.712]
 view_tilts: [0.6, 1.2]
+view_rolls: [0.0, 3.142]
 speed_m_s: 0.1
 angular_speed_rad_s: 0.8
 settle_s: 0.05

@@ -166,6 +166,13 @@ def train_cmd(
     ] = None,
     resume: Annotated[Path | None, typer.Option("--resume", help="Continue this run folder exactly.")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda (cuda:N).")] = "cpu",
+    with_ablation: Annotated[
+        bool,
+        typer.Option(
+            "--with-ablation",
+            help="Also train the w/o-c_t ablation (no contact latent) into RUN/wo_contact/ for rig eval.",
+        ),
+    ] = False,
 ) -> None:
     """Train VIRDO++ on recorded sessions: stage 1 (object module), then stage 2 (dynamics).
 
@@ -176,7 +183,8 @@ def train_cmd(
 
     import yaml
 
-    from virdo.dataset import build_training_data
+    from virdo.dataset import build_training_data, write_split
+    from virdo.evaluate import ABLATION_DIR
     from virdo.train import PRESETS, TrainConfig, train
 
     if preset == "auto":
@@ -199,11 +207,78 @@ def train_cmd(
         raise RigError(f"--config {config}: {err}") from err
     dataset, normalization = build_training_data(data, say=lambda msg: typer.echo(msg, err=True))
     run_dir = resume or out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{preset}"
+    if resume is None:
+        write_split(run_dir, dataset, data)
     result = train(dataset, cfg, run_dir, device, resume=resume is not None, normalization=normalization)
     typer.echo(
         f"train: done, {result.global_step} steps; run folder {result.run_dir} "
         f"(checkpoint, metrics.jsonl, loss_curves.png)"
     )
+    ablation_dir = Path(run_dir) / ABLATION_DIR
+    if with_ablation or (resume is not None and (ablation_dir / "checkpoint.pt").is_file()):
+        typer.echo("train: the w/o-c_t ablation (contact_dim 0), same data and schedule", err=True)
+        abl_cfg = cfg.with_overrides({"model": {"contact_dim": 0}})
+        again = resume is not None and (ablation_dir / "checkpoint.pt").is_file()
+        res = train(dataset, abl_cfg, ablation_dir, device, resume=again, normalization=normalization)
+        typer.echo(f"train: ablation done, {res.global_step} steps; run folder {res.run_dir}")
+
+
+@app.command("eval")
+def eval_cmd(
+    run: Annotated[Path, typer.Argument(help="The run folder of `rig train` (holds checkpoint.pt).")],
+    data: Annotated[
+        Path, typer.Argument(help="Recordings with the trajectories to evaluate, e.g. recordings/.")
+    ],
+    out: Annotated[Path | None, typer.Option("--out", help="Report folder (default: RUN/report).")] = None,
+    particles: Annotated[int, typer.Option(help="Particles n of the filter.")] = 40,
+    gamma: Annotated[float, typer.Option(help="Weight sharpness: w = exp(-gamma |f_hat - f|).")] = 0.7,
+    epochs: Annotated[int, typer.Option(help="Refine epochs e per filter step.")] = 10,
+    explore: Annotated[float, typer.Option(help="Exploration share beta of resampling.")] = 0.25,
+    occlusion: Annotated[
+        float, typer.Option(help="Hide the bottom fraction of the tool's height on test clouds (0: none).")
+    ] = 0.15,
+    ablation: Annotated[
+        Path | None,
+        typer.Option("--ablation", help="The w/o-c_t run (default: RUN/wo_contact when it exists)."),
+    ] = None,
+    resolution: Annotated[int, typer.Option(help="Marching-cubes samples per axis over [-1, 1]^3.")] = 96,
+    max_trajectories: Annotated[
+        int | None, typer.Option(help="Evaluate at most this many trajectories per object and split.")
+    ] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda (cuda:N).")] = "cpu",
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Estimate and predict deformed geometry and wrench on recorded trajectories; report as the paper does.
+
+    Writes RUN/report/report.md (the paper's tables with its numbers beside ours), report.json and PNGs.
+    Example: ``rig train recordings/ --with-ablation --out runs/a`` then ``rig eval runs/a recordings/``
+    """
+    from virdo.evaluate import EvalConfig, evaluate, format_main_tables
+
+    cfg = EvalConfig(
+        particles=particles,
+        gamma=gamma,
+        epochs=epochs,
+        explore=explore,
+        occlusion=occlusion,
+        resolution=resolution,
+        max_trajectories=max_trajectories,
+    )
+    out_dir = out or run / "report"
+    report = evaluate(
+        run,
+        data,
+        out_dir,
+        cfg,
+        ablation=ablation,
+        device=device,
+        progress=progress,
+        say=lambda msg: typer.echo(msg, err=True),
+    )
+    typer.echo(format_main_tables(report))
+    typer.echo(f"\neval: report {out_dir / 'report.md'} (and report.json); figures:")
+    for name in report["figures"]:
+        typer.echo(f"  {out_dir / name}")
 
 
 @app.command("info")

@@ -927,6 +927,50 @@ def bottom_band_mask(
     return p @ a < s_min + float(fraction) * (s_max - s_min)
 
 
+def downsample_by_side(
+    points: np.ndarray, normals: np.ndarray, voxel: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-downsample and estimate normals, separately for each of the six dominant normal directions.
+
+    Merging views of a tool: a plain voxel downsample averages every point of a voxel, normals included, so
+    on a blade thinner than a voxel the two faces fall into the same voxels, their opposite normals cancel
+    and the face seen in fewer views disappears (and the signed distances derived from the cloud then call
+    free space "inside"). Grouping by the dominant normal direction keeps the faces apart.
+
+    Returns the downsampled points and their outward normals: PCA normals over a 3-voxel radius oriented
+    like the voxel-averaged scanner normals, or those averaged normals where the two disagree by more than
+    30 degrees.
+    """
+    import open3d as o3d
+
+    axis = np.argmax(np.abs(normals), axis=1)
+    sign = np.take_along_axis(normals, axis[:, None], axis=1)[:, 0] >= 0.0
+    group = 2 * axis + sign
+    out_p, out_n = [], []
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel, max_nn=30)
+    for g in range(6):
+        sel = group == g
+        if not sel.any():
+            continue
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sel]))
+        pcd.normals = o3d.utility.Vector3dVector(normals[sel])
+        down = pcd.voxel_down_sample(voxel)
+        measured = np.asarray(down.normals).copy()
+        measured /= np.linalg.norm(measured, axis=1, keepdims=True)
+        if len(down.points) >= 3:
+            down.estimate_normals(search)
+            est = np.asarray(down.normals).copy()
+            dot = np.einsum("ij,ij->i", est, measured)
+            est *= np.where(dot < 0.0, -1.0, 1.0)[:, None]
+            bad = np.abs(dot) < math.cos(math.radians(30.0))
+            est[bad] = measured[bad]
+        else:
+            est = measured
+        out_p.append(np.asarray(down.points))
+        out_n.append(est / np.linalg.norm(est, axis=1, keepdims=True))
+    return np.concatenate(out_p), np.concatenate(out_n)
+
+
 def occlude_bottom(
     points: np.ndarray,
     fraction: float = DEFAULT_OCCLUSION_FRACTION,

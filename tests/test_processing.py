@@ -512,3 +512,27 @@ def test_process_scan_on_a_sim_scan() -> None:
     tight = Normalization(norm.scale * 3.0, norm.offset)
     with pytest.raises(ProcessingError, match=r"outside \[-1, 1\]\^3"):
         process_scan(cloud_xyz_view(cloud), T_bc, T_bw, big, normalization=tight)
+
+
+def test_nominal_merge_keeps_both_faces_of_a_blade_thinner_than_a_voxel() -> None:
+    """The nominal scan's merge: a 0.4 mm blade seen from both sides (more often from one, as a real scan
+    is) keeps both faces, each with its own outward normals, after a 1.5 mm voxel downsample."""
+    from protocols.nominal_scan import NominalScan
+
+    rng = np.random.default_rng(0)
+
+    def face(n: int, y: float, ny: float) -> tuple[np.ndarray, np.ndarray]:
+        p = np.column_stack([rng.uniform(-0.02, 0.02, n), np.full(n, y), rng.uniform(0.1, 0.2, n)])
+        return p, np.tile([0.0, ny, 0.0], (n, 1))
+
+    proto = NominalScan.__new__(NominalScan)
+    proto.params = NominalScan.Params(voxel_m=0.0015)
+    front, back = face(6000, -0.0002, -1.0), face(800, 0.0002, 1.0)
+    proto.views = [front[0], back[0]]
+    proto.view_normals = [front[1], back[1]]
+    pts, nrm = proto.merged()
+    plus = nrm[:, 1] > 0.9
+    minus = nrm[:, 1] < -0.9
+    assert plus.sum() > 200 and minus.sum() > 200  # a plain voxel average keeps almost none of the back
+    assert np.all(pts[plus, 1] > 0) and np.all(pts[minus, 1] < 0)
+    assert plus.sum() + minus.sum() >= 0.95 * len(pts)

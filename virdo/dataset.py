@@ -8,9 +8,10 @@ in the wrist frame with normals, averaged wrench, wrist pose, executed action). 
 Nominal shapes -> signed distances: on-surface points are the nominal cloud (normalized); off-surface
 points are drawn near the surface (offsets along a normal-jittered direction, Gaussian with
 ``near_sigma`` in normalized units) and uniformly in [-1, 1]^3; their signed distance is the distance to
-the nearest nominal point, signed by the side of that point's outward normal (negative inside). This is
-exact near the surface and a good approximation away from it for the tools we scan; the recorded cloud
-has normals on both faces of a thin blade, so the sign flips correctly across it.
+the nearest nominal point, signed by the side of that point's outward normal (negative inside, only when
+clearly on the inner side: :data:`INSIDE_COS`). This is exact near the surface and a good approximation
+away from it for the tools we scan; the nominal cloud has normals on both faces of a thin blade
+(``nominal_scan`` shows both and merges them apart), so the sign flips correctly across it.
 
 Trajectories (episodes) are split 9:1 into train/test per object, in episode order after a seeded shuffle
 (the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the rig config) are excluded.
@@ -34,7 +35,16 @@ from rig.errors import RecordingError
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
 CACHE_DIR = ".virdo_cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+
+#: Farther from the cloud than its sampling scale (the median distance of a sample to its 8th neighbour),
+#: a point is inside only when the direction from its nearest cloud point makes an angle with that point's
+#: normal whose cosine is below ``-INSIDE_COS``. Beyond a blade's rim the nearest point is on the rim, the
+#: direction is nearly perpendicular to the face normals there and the plain sign test flips at random,
+#: calling free space "inside" (0.17 % of uniform samples in the box of a sim spatula, against its true
+#: surface, some 0.5 units from it); with 0.1, 0.04 %. Closer than that scale the nearest sample is too
+#: coarse a proxy of the surface for an angle test, and its side alone decides.
+INSIDE_COS = 0.1
 
 
 @dataclass(frozen=True)
@@ -60,12 +70,19 @@ class SessionRef:
 
 
 def find_sessions(root: Path) -> list[SessionRef]:
-    """Every session folder under ``root`` (``root`` itself may be one), with its complete episodes."""
+    """Every session folder under ``root``, at any depth (``root`` itself may be one; hidden folders are
+    skipped), with its complete episodes."""
     root = Path(root)
     if not root.is_dir():
         raise RecordingError(f"{root}: no such folder; record with `rig collect` first")
     metas = (
-        [root / "session.yaml"] if (root / "session.yaml").is_file() else sorted(root.glob("*/session.yaml"))
+        [root / "session.yaml"]
+        if (root / "session.yaml").is_file()
+        else sorted(
+            p
+            for p in root.rglob("session.yaml")
+            if not any(part.startswith(".") for part in p.relative_to(root).parts)
+        )
     )
     out = []
     for meta in metas:
@@ -81,6 +98,59 @@ def find_sessions(root: Path) -> list[SessionRef]:
 
         out.append(SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, episodes))
     return out
+
+
+CONTACT_PROTOCOLS = ("spatula_table", "wok", "bike_chain")
+
+
+def sort_sessions(
+    sessions: list[SessionRef],
+) -> tuple[dict[str, Path], dict[str, list[Path]], dict[str, str]]:
+    """``(nominal, contact, splits)`` of some sessions: per object its nominal_scan episode, its contact
+    episodes in trajectory order (trajectory ``k`` of an object is ``contact[object][k]``), and its split
+    (``train``/``test`` as the rig config named it)."""
+    nominal: dict[str, Path] = {}
+    contact: dict[str, list[Path]] = {}
+    splits: dict[str, str] = {}
+    for s in sessions:
+        splits[s.object_id] = s.split
+        if s.protocol == "nominal_scan":
+            if s.episodes:
+                nominal[s.object_id] = s.episodes[0]
+        elif s.protocol in CONTACT_PROTOCOLS:
+            contact.setdefault(s.object_id, []).extend(s.episodes)
+    return nominal, {k: sorted(v) for k, v in contact.items()}, splits
+
+
+def step_from_record(
+    rec, object_index: int, trajectory: int, step: int, rng: np.random.Generator, max_points: int
+) -> StepData:
+    """One recorded ``StepRecord`` as :class:`StepData`: the cloud (at most ``max_points``, drawn with
+    ``rng``) and its normals normalized with the step's recorded normalization; pose as position +
+    quaternion (position only for 3-D actions, the chain)."""
+    scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
+    pts = rec.cloud.valid_xyz().astype(np.float64)
+    nrm = np.stack([rec.cloud.field_array(f"normal_{a}") for a in "xyz"], axis=-1).reshape(-1, 3)
+    pts, nrm = _subsample(pts, nrm, max_points, rng)
+    q = rec.wrist_pose.orientation
+    pose = np.array([*rec.wrist_pose.position.to_array(), q.x, q.y, q.z, q.w])
+    action = np.asarray(rec.action_executed, dtype=float)
+    if action.shape[0] == 3:
+        pose = pose[:3]
+    return StepData(
+        object_index, trajectory, step, (pts - offset) * scale, nrm, rec.wrench.to_array(), pose, action
+    )
+
+
+def trajectory_fingerprint(trajectory: TrajectoryData) -> str:
+    """A content key of a trajectory (its poses, wrenches and actions as float32), the same however the
+    recordings are re-read: ``rig train`` stores the keys of its train/test split in the run folder and
+    ``rig eval`` uses them to tell trained-on trajectories from unseen ones."""
+    h = hashlib.sha256()
+    for s in trajectory.steps:
+        for a in (s.pose, s.wrench, s.action):
+            h.update(np.ascontiguousarray(a, dtype=np.float32).tobytes())
+    return h.hexdigest()[:32]
 
 
 def _cache_key(sessions: list[SessionRef], opts: DatasetOptions) -> str:
@@ -136,7 +206,11 @@ def signed_distance_samples(
     q = np.concatenate([near, uniform])
     dist, nn = tree.query(q)
     side = np.einsum("ij,ij->i", q - points[nn], normals[nn])
-    sdf = np.where(side >= 0, dist, -dist)
+    # the cloud's sampling scale: the median distance of a sample to its 8th neighbour; within it the
+    # nearest sample's side decides, farther only a clear angle says "inside"
+    reach = float(np.median(tree.query(points, k=min(9, len(points)))[0][:, -1]))
+    inside = (side < 0) & ((dist <= reach) | (side < -INSIDE_COS * dist))
+    sdf = np.where(inside, -dist, dist)
     return q.astype(np.float32), sdf.astype(np.float32)
 
 
@@ -170,16 +244,7 @@ def build_training_data(
             return pickle.load(f)
 
     rng = np.random.default_rng(opts.seed)
-    nominal: dict[str, Path] = {}
-    contact: dict[str, list[Path]] = {}
-    splits: dict[str, str] = {}
-    for s in sessions:
-        splits[s.object_id] = s.split
-        if s.protocol == "nominal_scan":
-            if s.episodes:
-                nominal[s.object_id] = s.episodes[0]
-        elif s.protocol in ("spatula_table", "wok", "bike_chain"):
-            contact.setdefault(s.object_id, []).extend(s.episodes)
+    nominal, contact, splits = sort_sessions(sessions)
     wanted = sorted(o for o in contact if opts.include_test_objects or splits.get(o) != "test")
     if not wanted:
         raise RecordingError(
@@ -197,30 +262,11 @@ def build_training_data(
             )
         trajectories: list[list[StepData]] = []
         scale = offset = None
-        for episode_no, ep in enumerate(sorted(contact[obj])):
+        for episode_no, ep in enumerate(contact[obj]):
             steps = []
             for rec in iter_steps(ep):
                 scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
-                pts = rec.cloud.valid_xyz().astype(np.float64)
-                nrm = np.stack([rec.cloud.field_array(f"normal_{a}") for a in "xyz"], axis=-1).reshape(-1, 3)
-                pts, nrm = _subsample(pts, nrm, opts.max_cloud_points, rng)
-                q = rec.wrist_pose.orientation
-                pose = np.array([*rec.wrist_pose.position.to_array(), q.x, q.y, q.z, q.w])
-                action = np.asarray(rec.action_executed, dtype=float)
-                if action.shape[0] == 3:
-                    pose = pose[:3]
-                steps.append(
-                    StepData(
-                        oi,
-                        episode_no,
-                        len(steps),
-                        (pts - offset) * scale,
-                        nrm,
-                        rec.wrench.to_array(),
-                        pose,
-                        action,
-                    )
-                )
+                steps.append(step_from_record(rec, oi, episode_no, len(steps), rng, opts.max_cloud_points))
             if steps:
                 trajectories.append(steps)
         if not trajectories:
@@ -249,3 +295,40 @@ def build_training_data(
         pickle.dump((data, norms), f)
     tmp.replace(cache)
     return data, norms
+
+
+SPLIT_FILE = "dataset.json"
+
+
+def write_split(run_dir: Path, data: TrainingData, root: Path) -> Path:
+    """Record which trajectories a run trains on: ``<run_dir>/dataset.json`` with the recordings folder, the
+    object ids and per object the :func:`trajectory_fingerprint` of its train and test trajectories."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ids = [o.object_id for o in data.objects]
+    split: dict[str, dict[str, list[str]]] = {"train": {}, "test": {}}
+    for name, trajs in (("train", data.train_trajectories), ("test", data.test_trajectories)):
+        for t in trajs:
+            split[name].setdefault(ids[t.object_index], []).append(trajectory_fingerprint(t))
+    doc = {"recordings": str(Path(root).resolve()), "objects": ids, **split}
+    path = run_dir / SPLIT_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_split(run_dir: Path) -> dict | None:
+    """The ``dataset.json`` of :func:`write_split`, or ``None`` when the run folder has none."""
+    path = Path(run_dir) / SPLIT_FILE
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise RecordingError(
+            f"{path}: not valid JSON ({err}); delete it to fall back to the dataset's split"
+        ) from err
+    if not isinstance(doc, dict) or not isinstance(doc.get("train"), dict):
+        raise RecordingError(f"{path}: not a rig dataset split (no 'train' mapping); delete it or retrain")
+    return doc

@@ -26,6 +26,7 @@ import numpy as np
 
 from drivers.sim.geometry import TriMesh, make_transform, rotation_about_axis, rotation_between
 from drivers.sim.scanner import Scanner
+from rig.processing import downsample_by_side
 
 __all__ = ["NominalCloud", "nominal_scan", "view_rotations"]
 
@@ -66,45 +67,6 @@ def view_rotations(n_views: int) -> list[np.ndarray]:
         R = rotation_about_axis([0.0, 0.0, 1.0], golden * j) @ rotation_between(v, [0.0, 0.0, -1.0])
         out.append(R)
     return out
-
-
-def _downsample_by_side(
-    points: np.ndarray, normals: np.ndarray, voxel: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsample and estimate normals, separately for each of the six dominant normal directions.
-
-    Returns the downsampled points and their outward normals: PCA normals over a 3-voxel radius oriented
-    like the voxel-averaged scanner normals, or those averaged normals where the two disagree by more than
-    30 degrees.
-    """
-    import open3d as o3d
-
-    axis = np.argmax(np.abs(normals), axis=1)
-    sign = np.take_along_axis(normals, axis[:, None], axis=1)[:, 0] >= 0.0
-    group = 2 * axis + sign
-    out_p, out_n = [], []
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel, max_nn=30)
-    for g in range(6):
-        sel = group == g
-        if not sel.any():
-            continue
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sel]))
-        pcd.normals = o3d.utility.Vector3dVector(normals[sel])
-        down = pcd.voxel_down_sample(voxel)
-        measured = np.asarray(down.normals).copy()
-        measured /= np.linalg.norm(measured, axis=1, keepdims=True)
-        if len(down.points) >= 3:
-            down.estimate_normals(search)
-            est = np.asarray(down.normals).copy()
-            dot = np.einsum("ij,ij->i", est, measured)
-            est *= np.where(dot < 0.0, -1.0, 1.0)[:, None]
-            bad = np.abs(dot) < math.cos(math.radians(30.0))
-            est[bad] = measured[bad]
-        else:
-            est = measured
-        out_p.append(np.asarray(down.points))
-        out_n.append(est / np.linalg.norm(est, axis=1, keepdims=True))
-    return np.concatenate(out_p), np.concatenate(out_n)
 
 
 def nominal_scan(
@@ -164,5 +126,5 @@ def nominal_scan(
             f"nominal_scan: only {merged_p.shape[0]} points came back; the object is too small for the "
             f"scanner's resolution ({scanner.width}x{scanner.height})"
         )
-    p, n = _downsample_by_side(merged_p, merged_n, voxel_mm * 1e-3)
+    p, n = downsample_by_side(merged_p, merged_n, voxel_mm * 1e-3)
     return NominalCloud(points=p, normals=n, n_views=n_views, voxel_mm=float(voxel_mm), seed=int(seed))
