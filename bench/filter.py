@@ -13,14 +13,18 @@ derivative):
   autograd with ``create_graph``, Chamfer by ``cdist``, Adam on the particles (frozen networks).
 - ``engine``: :class:`virdo.filter.RefineEngine` (O's weights once per filter, D per epoch for all
   particles, hand-written ReLU SDF gradients, bf16 products where native), in ``float32`` and in the
-  default ``auto`` dtype; also without the normal term.
+  default ``auto`` dtype; also without the normal term. With ``--threads`` > 1 the engine splits the
+  particle chunks over the threads (``RefineEngine.split_particles``, the default); ``intra-op threads``
+  is the same engine with every product spread over the threads instead.
 - ``filter step``: a whole :meth:`ParticleFilter.estimate` + :meth:`ParticleFilter.predict` (Refine plus
-  weights, resampling, propagation).
+  weights, resampling, propagation); its breakdown is its engine's (``other`` also holds the filter's own
+  work outside Refine).
 
 Variants are interleaved over ``--repeats`` rounds (median and min of wall time, and process CPU time per
 thread: on a shared machine other processes inflate the wall time; the load average is printed). The
 breakdown columns: ``hyper`` (F and Psi_d, plus Psi_o in the baseline), ``sdf`` (SDF queries with the input
-gradient), ``backward`` (to the particles), ``other`` (loss terms incl. nearest neighbours, Adam).
+gradient), ``backward`` (to the particles), ``other`` (the rest of the wall time: loss terms incl. nearest
+neighbours, Adam, glue).
 
 **Chamfer** (``--chamfer``): trains the ``tiny`` preset on synthetic paddles (about a minute, ``--stage2``
 epochs of stage 2), runs the
@@ -178,6 +182,10 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     variants["engine float32"] = RefineEngine(model, alpha, nominal, replace(rcfg, dtype="float32"), rng)
     if auto != "float32":
         variants[f"engine {auto}"] = RefineEngine(model, alpha, nominal, replace(rcfg, dtype=auto), rng)
+        if torch.get_num_threads() > 1 and device.type == "cpu":
+            intra = RefineEngine(model, alpha, nominal, replace(rcfg, dtype=auto), rng)
+            intra.split_particles = False
+            variants[f"engine {auto}, intra-op threads"] = intra
         variants[f"engine {auto}, no normal term"] = RefineEngine(
             model, alpha, nominal, replace(rcfg, dtype=auto, normal_term=False), rng
         )
@@ -199,19 +207,24 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
             return baseline_refine(
                 model, alpha, c0, f_t, p_t, cloud_t, normals_t, nominal_t, rcfg, rng, device
             )
+        eng = v.engine if isinstance(v, ParticleFilter) else v
+        before = dict(eng.timings)
+        t0 = time.perf_counter()
         if isinstance(v, ParticleFilter):
             v.reset()
             v.estimate(step)
             v.predict(step.action)
-            return {}
-        before = dict(v.timings)
-        v.refine(c0, step.wrench, step.pose, step.cloud, step.normals)
-        d = {k: v.timings[k] - before[k] for k in v.timings}
+        else:
+            v.refine(c0, step.wrench, step.pose, step.cloud, step.normals)
+        _sync(device)
+        wall = time.perf_counter() - t0
+        d = {k: eng.timings[k] - before[k] for k in eng.timings}
+        main = d["hyper"] + d["sdf"] + d["backward_sdf"] + d["backward_hyper"]
         return {
             "hyper": d["hyper"],
             "sdf": d["sdf"],
             "backward": d["backward_sdf"] + d["backward_hyper"],
-            "other": d["loss"] + d["optimizer"],
+            "other": wall - main,  # loss terms, Adam (and the filter's own work)
         }
 
     for v in variants.values():  # warm-up (allocator, oneDNN kernels)

@@ -53,10 +53,19 @@ is organised around what actually changes (:class:`RefineEngine`):
   compute capability >= 8 on CUDA), accumulating in float32; coordinates go through the first layer and the
   SDF and displacement out of the last layer as hi + lo bf16 pairs (float32 accuracy), and the loss is
   float32. On CPU, ReLU and its mask run on the bf16 bit patterns as int16 (4x faster than bf16
-  elementwise kernels). ``dtype="float32"`` gives the exact path.
+  elementwise kernels), and the masks of backpropagated products are applied in place. The first layers
+  take their bias inside the product (a constant-1 input row), and Psi_d's wide last layers have a
+  backward of one product (:class:`_FrozenLinear`). ``dtype="float32"`` gives the exact path.
 - On CPU the SDF pass runs a cache-sized chunk of particles at a time (forward, loss and backward
-  together; ``RefineConfig.chunk``).
-- Nearest nominal points for the correspondence term come from a k-d tree built once.
+  together; ``RefineConfig.chunk``). With ``torch.get_num_threads() > 1`` the chunks are split over that
+  many threads, each running its products on one intra-op thread (``RefineEngine.split_particles``): the
+  threads meet once per epoch instead of at every product, and one thread's Python overlaps the other's
+  products. The hyper-networks and Adam keep all intra-op threads. Same numbers as one thread (up to
+  rounding: the chunks differ).
+- Nearest nominal points for the correspondence term come from a k-d tree built once, queried once per
+  epoch for the cloud points' 16 nearest candidates (every particle moves the same points by its own
+  small correction; a distance bound says when the best candidate is provably the nearest, the rest are
+  queried: :class:`_NearestNominal`).
 
 The refined particles' losses reported (and used by ``"min_loss"``) are those of the last epoch's forward
 pass, i.e. just before its update step.
@@ -67,9 +76,12 @@ L_nominal (Eq. 1 and its regularizers) with the object module frozen, from ``alp
 
 from __future__ import annotations
 
+import itertools
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -137,6 +149,7 @@ class RefineConfig:
         chunk: particles per SDF pass (forward, loss and backward together, so the activations stay in
             cache: on a 2-core CPU 10 particles x 500 points ran ~30 % faster than all 40 at once); 0 = all;
             ``None``: on CPU as many as keep ~16 MB of activations (8 at the paper's sizes), all on CUDA.
+            With particles split over threads the chunk count is rounded up to a multiple of the threads.
         dtype: ``"auto"`` (bfloat16 where native and the networks are at least 128 wide, else float32),
             ``"bfloat16"`` or ``"float32"``.
         weights / loss: lambda_5..lambda_8 and delta (:mod:`virdo.losses`).
@@ -288,6 +301,16 @@ def _masked(grad: Tensor, h: Tensor) -> Tensor:
     return torch.ops.aten.threshold_backward(grad, h, 0)
 
 
+def _mask_(grad: Tensor, h: Tensor) -> Tensor:
+    """:func:`_masked` in place on a fresh ``grad`` (the product just computed): writing back into the lines
+    just read saves a new buffer's memory traffic (~25 % of a 256 x 500 x 8 product + mask on CPU)."""
+    if grad.dtype == torch.bfloat16 and grad.device.type == "cpu":
+        g16 = grad.view(torch.int16)
+        torch.ops.aten.threshold_backward.grad_input(g16, h.view(torch.int16), 0, grad_input=g16)
+        return grad
+    return torch.ops.aten.threshold_backward.grad_input(grad, h, 0, grad_input=grad)
+
+
 def _hi_lo(t: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
     """``t = hi + lo``, both in ``dtype`` (``lo = None`` in float32): float32 accuracy from two bf16 parts."""
     if dtype == torch.float32:
@@ -297,15 +320,27 @@ def _hi_lo(t: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
 
 
 def _first_layer_operands(
-    x: Tensor, w: Tensor, dtype: torch.dtype, dim_x: int, dim_w: int
+    x: Tensor, w: Tensor, b: Tensor, dtype: torch.dtype, dim_x: int, dim_w: int
 ) -> tuple[Tensor, Tensor]:
-    """Operands of ``x . w`` over the 3 coordinates with ~float32 accuracy in a ``dtype`` product:
-    ``[x_hi, x_lo, x_hi] . [w_hi, w_hi, w_lo]`` (the ``x_lo w_lo`` term is below float32 rounding)."""
+    """Operands of ``x . w + b`` over the 3 coordinates with ~float32 accuracy in one ``dtype`` product:
+    ``[x_hi, x_lo, x_hi, 1, 1] . [w_hi, w_hi, w_lo, b_hi, b_lo]`` (the ``x_lo w_lo`` term is below float32
+    rounding); float32: ``[x, 1] . [w, b]``. The bias rides in the product (no separate broadcast pass, and
+    its gradient comes out of the weight-gradient product: :func:`_split_first_layer_grad`).
+    ``b`` has ``w``'s shape without the ``dim_w`` axis."""
     xh, xl = _hi_lo(x, dtype)
     wh, wl = _hi_lo(w, dtype)
-    if xl is None or wl is None:
-        return xh, wh
-    return torch.cat([xh, xl, xh], dim=dim_x), torch.cat([wh, wh, wl], dim=dim_w)
+    bh, bl = _hi_lo(b.unsqueeze(dim_w), dtype)
+    one = torch.ones_like(xh.narrow(dim_x, 0, 1))
+    if xl is None or wl is None or bl is None:
+        return torch.cat([xh, one], dim=dim_x), torch.cat([wh, bh], dim=dim_w)
+    return torch.cat([xh, xl, xh, one, one], dim=dim_x), torch.cat([wh, wh, wl, bh, bl], dim=dim_w)
+
+
+def _split_first_layer_grad(g: Tensor) -> tuple[Tensor, Tensor]:
+    """The gradient ``(..., 4 | 11)`` for :func:`_first_layer_operands`' operand -> ``dW (..., 3), db``."""
+    if g.shape[-1] == 4:
+        return g[..., :3], g[..., 3]
+    return g[..., :3] + g[..., 3:6] + g[..., 6:9], g[..., 9]
 
 
 def _output_layer(h: Tensor, w: Tensor, b: Tensor, dtype: torch.dtype) -> Tensor:
@@ -336,13 +371,8 @@ class _ObjectNet:
         ws = [params[f"layers.{i}.weight"][0].detach().float() for i in range(n_layers)]
         bs = [params[f"layers.{i}.bias"][0].detach().float() for i in range(n_layers)]
         w0 = ws[0]  # (H0, 3)
-        if dtype == torch.float32:
-            first = w0
-        else:
-            hi = w0.to(dtype).float()
-            first = torch.cat([hi, hi, w0 - hi], dim=1)  # (H0, 9)
-        self.first_t = first.t().contiguous().to(dtype)  # (3 | 9, H0) for x @ W^T
-        self.first_b = bs[0].to(dtype)
+        _, first = _first_layer_operands(torch.zeros(1, 3), w0, bs[0], dtype, 1, 1)  # (H0, 4 | 11)
+        self.first_t = first.t().contiguous()  # (4 | 11, H0) for [x, 1] @ [W, b]^T
         self.hidden_t = [ws[i].t().contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (in, out)
         self.hidden = [ws[i].contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (out, in)
         self.hidden_b = [bs[i].to(dtype) for i in range(1, n_layers - 1)]
@@ -354,14 +384,15 @@ class _ObjectNet:
         self.first_grad = gh.contiguous() if gl is None else torch.cat([gh, gl], dim=1).contiguous()
 
     def _inputs(self, xp: Tensor) -> Tensor:
+        one = torch.ones(xp.shape[0], 1, dtype=self.dtype, device=xp.device)
         if self.dtype == torch.float32:
-            return xp
+            return torch.cat([xp, one], dim=1)
         hi = xp.to(self.dtype)
-        return torch.cat([hi, (xp - hi.float()).to(self.dtype), hi], dim=1)
+        return torch.cat([hi, (xp - hi.float()).to(self.dtype), hi, one, one], dim=1)
 
     def forward_and_gradient(self, xp: Tensor) -> tuple[Tensor, Tensor]:
         """``xp (P, 3)`` float32 -> ``O(xp) (P,)`` and ``grad_x O (P, 3)``, float32 (exact for ReLU)."""
-        h = _relu_(torch.addmm(self.first_b, self._inputs(xp), self.first_t))
+        h = _relu_(torch.mm(self._inputs(xp), self.first_t))
         hs = [h]
         for wt, b in zip(self.hidden_t, self.hidden_b, strict=True):
             h = _relu_(torch.addmm(b, h, wt))
@@ -371,7 +402,7 @@ class _ObjectNet:
         # grad: W_last row -> mask -> @ W_{last-1} -> mask ... -> @ W_0
         r = _masked(self.last_row.expand_as(hs[-1]), hs[-1])
         for i in range(len(self.hidden) - 1, -1, -1):
-            r = _masked(torch.mm(r, self.hidden[i]), hs[i])
+            r = _mask_(torch.mm(r, self.hidden[i]), hs[i])
         g = torch.mm(r, self.first_grad).float()  # (P, 3) or hi and lo parts (P, 6)
         return s, (g if g.shape[1] == 3 else g[:, :3] + g[:, 3:])
 
@@ -402,9 +433,9 @@ class _DeformedSdfFunction(torch.autograd.Function):
         ws = [w.to(dt) for w in raw]
         bs = list(wb[1::2])
         n, npts = ws[0].shape[0], x.shape[0]
-        xt, w0 = _first_layer_operands(x.t()[None], raw[0], dt, 1, 2)  # (1, 3|9, N), (n, H0, 3|9)
+        xt, w0 = _first_layer_operands(x.t()[None], raw[0], bs[0], dt, 1, 2)  # (1, 4|11, N), (n, H0, 4|11)
         hs: list[Tensor] = []  # D's hidden activations h_0 .. h_{L-2}, (n, width, N)
-        h = _relu_(torch.baddbmm(bs[0].to(dt)[:, :, None], w0, xt.expand(n, -1, -1)))
+        h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
         hs.append(h)
         for i in range(1, last):
             h = _relu_(torch.baddbmm(bs[i].to(dt)[:, :, None], ws[i], h))
@@ -415,21 +446,23 @@ class _DeformedSdfFunction(torch.autograd.Function):
         s = s.reshape(n, npts)
         vt = v.reshape(n, npts, 3).transpose(1, 2)  # (n, 3, N)
         us: list[Tensor] = []  # u~_{L-1} .. u~_0 of J_D^T v, feature-major
+        # W_{L-1}^T as its own contiguous (n, width, 3): K = 3 products are ~2x slower on a transposed view
+        w_last_t = ws[last].transpose(1, 2).contiguous()
         if need_grad_x:
             u = vt.to(dt)
             us.append(u)  # u~_{L-1} = v (the output layer is linear: no mask)
-            y = torch.bmm(ws[last].transpose(1, 2), u)
+            y = torch.bmm(w_last_t, u)
             for i in range(last - 1, 0, -1):
-                u = _masked(y, hs[i])
+                u = _mask_(y, hs[i])
                 us.append(u)
                 y = torch.bmm(ws[i].transpose(1, 2), u)
-            u = _masked(y, hs[0])
+            u = _mask_(y, hs[0])
             us.append(u)
-            w0h, w0l = _hi_lo(raw[0], dt)  # (n, H0, 3)
+            w0h, w0l = _hi_lo(raw[0].transpose(1, 2), dt)  # (n, 3, H0)
             if w0l is None:
-                gdt = torch.bmm(w0h.transpose(1, 2), u)
+                gdt = torch.bmm(w0h.contiguous(), u)
             else:
-                both = torch.bmm(torch.cat([w0h, w0l], dim=2).transpose(1, 2), u).float()
+                both = torch.bmm(torch.cat([w0h, w0l], dim=1), u).float()  # contiguous (n, 6, H0)
                 gdt = both[:, :3] + both[:, 3:]
             g = (vt + gdt.float()).transpose(1, 2).contiguous()
         else:
@@ -439,7 +472,7 @@ class _DeformedSdfFunction(torch.autograd.Function):
         ctx.need_grad_x = need_grad_x
         ctx.dtype = dt
         ctx.n_layers = n_layers
-        ctx.save_for_backward(xt, vt, *ws, *hs, *us)
+        ctx.save_for_backward(xt, vt, w_last_t, *ws, *hs, *us)
         return s, dx.contiguous(), g
 
     @staticmethod
@@ -448,16 +481,13 @@ class _DeformedSdfFunction(torch.autograd.Function):
         n_layers = ctx.n_layers
         last = n_layers - 1
         saved = ctx.saved_tensors
-        xt, vt = saved[0], saved[1]
-        ws = list(saved[2 : 2 + n_layers])
-        hs = list(saved[2 + n_layers : 2 + n_layers + last])
-        us = list(saved[2 + n_layers + last :])
+        xt, vt, w_last_t = saved[0], saved[1], saved[2]
+        ws = list(saved[3 : 3 + n_layers])
+        hs = list(saved[3 + n_layers : 3 + n_layers + last])
+        us = list(saved[3 + n_layers + last :])
         n = ws[0].shape[0]
         gw: list[Tensor] = [torch.empty(0)] * n_layers
         gb: list[Tensor] = [torch.empty(0)] * n_layers
-
-        def first_layer(g: Tensor) -> Tensor:  # W_0's gradient from the [x_hi, x_lo, x_hi] operand
-            return g if g.shape[2] == 3 else g[..., :3] + g[..., 3:6] + g[..., 6:]
 
         # (A): delta = dL/ddx + dL/ds * v, backpropagated through D (feature-major)
         delta = torch.zeros_like(vt) if grad_s is None else vt * grad_s[:, None, :]
@@ -465,30 +495,106 @@ class _DeformedSdfFunction(torch.autograd.Function):
             delta = delta + grad_dx.transpose(1, 2)
         d_a = delta.to(dt)  # (n, 3, N)
         for i in range(last, -1, -1):
-            prev = hs[i - 1] if i > 0 else xt.expand(n, -1, -1)
-            gw[i] = torch.bmm(d_a, prev.transpose(1, 2))
-            if i == 0:
-                gw[i] = first_layer(gw[i])
+            if i == 0:  # [x, 1] operand: W_0's and b_0's gradients from one product
+                gw[0], gb[0] = _split_first_layer_grad(torch.bmm(d_a, xt.transpose(1, 2).expand(n, -1, -1)))
+                break
+            gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2))
             gb[i] = d_a.sum(dim=2)
-            if i > 0:
-                d_a = _masked(torch.bmm(ws[i].transpose(1, 2), d_a), hs[i - 1])
+            wt = w_last_t if i == last else ws[i].transpose(1, 2)
+            d_a = _mask_(torch.bmm(wt, d_a), hs[i - 1])
         # (B): dL/dg through y_i = W_i^T u~_i (u~_i = m_i u_i for i < L-1), g = v + y_0
         if ctx.need_grad_x and grad_g is not None:
             d_y = grad_g.transpose(1, 2).to(dt)  # (n, 3, N)
             for i in range(n_layers):
-                gw[i] = torch.baddbmm(gw[i], us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
+                gw[i] = gw[i].contiguous() if i == 0 else gw[i]  # W_0's: a sum of slices, fresh
+                gw[i].baddbmm_(us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
                 if i == last:
                     break
-                d_y = _masked(torch.bmm(ws[i], d_y), hs[i])
+                d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
         out: list[Tensor | None] = [None, None, None]
         for i in range(n_layers):
             out += [gw[i], gb[i]]
         return tuple(out)
 
 
+class _FrozenLinear(torch.autograd.Function):
+    """``relu(h) @ W^T + b`` with ``W`` frozen in its compute dtype (Psi_d's wide last layers, bf16).
+
+    The backward is the one product ``grad @ W`` (nothing for ``W``/``b``): autograd's own linear backward
+    does the same product but adds a float32 -> bf16 cast node and copies of the (n, 65536) gradient."""
+
+    @staticmethod
+    def forward(ctx: Any, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        a = h.relu()
+        ctx.save_for_backward(a, w)
+        return torch.nn.functional.linear(a.to(w.dtype), w, b)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> Any:
+        a, w = ctx.saved_tensors
+        return torch.ops.aten.threshold_backward(torch.mm(grad.to(w.dtype), w).to(a.dtype), a, 0), None, None
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Refine
 # ------------------------------------------------------------------------------------------------------------
+
+
+class _NearestNominal:
+    """Exact nearest nominal points of ``x + dx`` for one epoch's cloud points ``x`` (shared by every
+    particle), without a k-d tree query per particle point.
+
+    Once per epoch each ``x`` gets its ``k`` nearest nominal points (one tree query for the ``N`` cloud
+    points instead of ``n N``); the ``k``-th distance ``R``. A point ``y`` outside that set has
+    ``|y - x| >= R``, so ``|y - (x + dx)| >= R - |dx|``: when the best candidate is nearer than that, it is
+    the nearest point. The others (large corrections) go to the tree.
+    """
+
+    def __init__(self, tree: cKDTree, nominal: Tensor, x: Tensor, k: int = 16) -> None:
+        self.tree = tree
+        kk = min(k, int(tree.n))
+        d, i = tree.query(x.detach().cpu().numpy(), k=kk)
+        d, i = np.asarray(d, dtype=np.float32).reshape(-1, kk), np.asarray(i).reshape(-1, kk)
+        dev = nominal.device
+        self.idx = torch.from_numpy(i.astype(np.int64)).to(dev)  # (N, k)
+        self.points = nominal[self.idx]  # (N, k, 3)
+        radius = torch.from_numpy(d[:, -1].copy()).to(dev)
+        self.radius = torch.full_like(radius, math.inf) if kk == tree.n else radius
+
+    def __call__(self, moved: Tensor, shift: Tensor) -> Tensor:
+        """``moved (c, N, 3)`` = ``x + dx``, ``shift (c, N)`` = ``|dx|`` -> nominal indices ``(c, N)``."""
+        d2 = (moved[:, :, None, :] - self.points[None]).pow(2).sum(dim=-1)  # (c, N, k)
+        best, j = d2.min(dim=2)
+        idx = self.idx[None].expand(moved.shape[0], -1, -1).gather(2, j[..., None])[..., 0]
+        unsure = best.sqrt() + 1e-5 >= self.radius[None] - shift  # float32 rounding margin
+        if bool(unsure.any()):
+            q = moved[unsure].cpu().numpy()
+            idx[unsure] = torch.from_numpy(self.tree.query(q)[1].astype(np.int64)).to(idx.device)
+        return idx
+
+
+_POOL_LOCK = threading.Lock()
+_POOL: dict[int, ThreadPoolExecutor] = {}
+
+
+def _chunk_pool(workers: int) -> ThreadPoolExecutor:
+    """The process's threads for split chunk passes (one pool per size, started once, shared by engines):
+    each runs its products on one intra-op thread (``torch``'s thread count is per thread; the caller's
+    own setting is restored)."""
+    with _POOL_LOCK:
+        pool = _POOL.get(workers)
+        if pool is not None:
+            return pool
+        before = torch.get_num_threads()
+        ready = threading.Barrier(workers, timeout=30)
+        pool = ThreadPoolExecutor(
+            workers, thread_name_prefix="refine", initializer=torch.set_num_threads, initargs=(1,)
+        )
+        for f in [pool.submit(ready.wait) for _ in range(workers)]:  # start every thread (initializer) now
+            f.result()
+        torch.set_num_threads(before)  # the initializers set the process default too
+        _POOL[workers] = pool
+        return pool
 
 
 @dataclass
@@ -524,7 +630,9 @@ class RefineEngine:
 
     ``timings`` accumulates seconds per part over all :meth:`refine` calls: ``hyper`` (F and Psi_d forward),
     ``sdf`` (the batched SDF forward), ``backward_sdf`` (its backward), ``backward_hyper`` (through Psi_d
-    and F to the particles), ``loss`` (terms incl. nearest neighbours), ``optimizer``.
+    and F to the particles), ``loss`` (terms incl. nearest neighbours), ``optimizer``. With the particles
+    split over threads, ``sdf``, ``loss`` and ``backward_sdf`` are shares of the parallel section's wall time
+    (each part's thread-seconds scaled so that the three add up to it).
     """
 
     def __init__(
@@ -577,6 +685,10 @@ class RefineEngine:
             ("hyper", "sdf", "backward_sdf", "backward_hyper", "loss", "optimizer"), 0.0
         )
         self.calls = 0
+        #: split the chunks of particles over ``torch.get_num_threads()`` threads on CPU (each with one
+        #: intra-op thread) instead of running each product on all threads: the threads synchronize once per
+        #: epoch instead of at every op, and one thread's Python overlaps the other's products.
+        self.split_particles = True
 
     # -- pieces -------------------------------------------------------------------------------------------
 
@@ -586,7 +698,10 @@ class RefineEngine:
         for w0, b0, rest, shape in self._hyper:
             h = torch.nn.functional.linear(z, w0, b0)
             for w, b in rest:
-                h = torch.nn.functional.linear(h.relu().to(w.dtype), w, b)
+                if w.dtype == torch.float32:
+                    h = torch.nn.functional.linear(h.relu(), w, b)
+                else:
+                    h = _FrozenLinear.apply(h, w, b)
             out.append(h.reshape(z.shape[0], *shape))
         return out
 
@@ -638,27 +753,31 @@ class RefineEngine:
                 wb = self.deform_weights(z)
                 t1 = self._now()
                 t["hyper"] += t1 - t0
-                grads = [torch.zeros_like(q) for q in wb] if train else []
-                totals, chunk_terms = [], []
+                grads = [torch.empty_like(q) for q in wb] if train else []  # every chunk writes its rows
                 step = (cfg.chunk if cfg.chunk is not None else self._auto_chunk(x.shape[0])) or n
-                for lo in range(0, n, step):  # the SDF pass and its backward, a cache-sized chunk at a time
-                    ta = self._now()
-                    wc = [q[lo : lo + step].detach().requires_grad_(train) for q in wb]
-                    s, dx, g = self.sdf(x, wc, need_g)
-                    tb = self._now()
-                    terms = self._terms(on.shape[0], x, s, dx, g, nrm, target, need_g)
-                    total = sum(terms[nm] * wt for nm, wt in self._weight_items() if nm in terms)
-                    totals.append(total.detach())
-                    chunk_terms.append({k_: v.detach() for k_, v in terms.items()})
-                    tc = self._now()
-                    t["sdf"] += tb - ta
-                    t["loss"] += tc - tb
-                    if train:
-                        for acc, gr in zip(grads, torch.autograd.grad(total.sum(), wc), strict=True):
-                            acc[lo : lo + step] = gr
-                        t["backward_sdf"] += self._now() - tc
-                loss_vec = torch.cat(totals)
-                last_terms = {k_: torch.cat([ct[k_] for ct in chunk_terms]) for k_ in chunk_terms[0]}
+                workers = self._workers(-(-n // step))
+                bounds = self._chunks(n, step, workers)
+                wbd = [q.detach() for q in wb]
+                near = (
+                    None
+                    if self.tree is None or self.nominal is None
+                    else _NearestNominal(self.tree, self.nominal, on)
+                )
+                args = (x, on.shape[0], nrm, target, need_g, train, wbd, grads, near)
+                tp = self._now()
+                if workers > 1:  # particles split over threads, one intra-op thread each
+                    pool = _chunk_pool(workers)
+                    results = list(pool.map(self._chunk_pass, bounds, *([a] * len(bounds) for a in args)))
+                else:
+                    results = [self._chunk_pass(b, *args) for b in bounds]
+                wall = self._now() - tp
+                busy = sum(sum(r[2]) for r in results)
+                scale = wall / busy if workers > 1 and busy > 0 else 1.0  # thread-seconds -> wall share
+                for r in results:
+                    for key, dt_ in zip(("sdf", "loss", "backward_sdf"), r[2], strict=True):
+                        t[key] += dt_ * scale
+                loss_vec = torch.cat([r[0] for r in results])
+                last_terms = {k_: torch.cat([r[1][k_] for r in results]) for k_ in results[0][1]}
                 if not train or opt is None:
                     break
                 t4 = self._now()
@@ -671,6 +790,52 @@ class RefineEngine:
             t["optimizer"] += t6 - t5
         self.calls += 1
         return RefineResult(c.detach(), loss_vec, last_terms, dict(t))
+
+    def _chunk_pass(
+        self,
+        bounds: tuple[int, int],
+        x: Tensor,
+        n_on: int,
+        nrm: Tensor,
+        target: Tensor | None,
+        need_g: bool,
+        train: bool,
+        wb: list[Tensor],
+        grads: list[Tensor],
+        near: _NearestNominal | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor], tuple[float, float, float]]:
+        """One chunk's SDF pass, loss and backward: writes its rows of ``grads``; returns its losses, terms
+        and seconds (sdf, loss, backward). Thread-safe for disjoint chunks (each has its own tensors)."""
+        lo, hi = bounds
+        with torch.enable_grad():
+            ta = self._now()
+            wc = [q[lo:hi].requires_grad_(train) for q in wb]
+            s, dx, g = self.sdf(x, wc, need_g)
+            tb = self._now()
+            terms = self._terms(n_on, x, s, dx, g, nrm, target, need_g, near)
+            total = sum(terms[nm] * wt for nm, wt in self._weight_items() if nm in terms)
+            tc = self._now()
+            if train:
+                for acc, gr in zip(grads, torch.autograd.grad(total.sum(), wc), strict=True):
+                    acc[lo:hi] = gr
+            td = self._now()
+        return total.detach(), {k_: v.detach() for k_, v in terms.items()}, (tb - ta, tc - tb, td - tc)
+
+    @staticmethod
+    def _chunks(n: int, step: int, workers: int = 1) -> list[tuple[int, int]]:
+        """``n`` particles in ``ceil(n / step)`` near-equal chunks, their count rounded up to a multiple of
+        ``workers`` (40 by 8: 5 x 8; with 2 workers 4 x 7 + 2 x 6)."""
+        k = -(-n // max(step, 1))
+        k = min(n, -(-k // workers) * workers)
+        cuts = [round(i * n / k) for i in range(k + 1)]
+        return [(a, b) for a, b in itertools.pairwise(cuts) if b > a]
+
+    def _workers(self, chunks: int) -> int:
+        """Threads for the chunk passes: on CPU with ``torch.get_num_threads() > 1`` and
+        :attr:`split_particles`, one per intra-op thread (at most one per chunk); else 1 (intra-op)."""
+        if self.device.type != "cpu" or not self.split_particles or chunks < 2:
+            return 1
+        return min(torch.get_num_threads(), chunks)
 
     def _auto_chunk(self, points: int) -> int:
         """Particles per SDF pass: all on CUDA; on CPU as many as keep ~16 MB of activations (8 tensors of
@@ -705,6 +870,7 @@ class RefineEngine:
         normals: Tensor,
         target: Tensor | None,
         need_g: bool,
+        near: _NearestNominal | None = None,
     ) -> dict[str, Tensor]:
         opts = self.config.loss
         red = opts.point_reduction
@@ -716,9 +882,13 @@ class RefineEngine:
         if self.tree is not None and self.nominal is not None:
             moved = x[None, :n_on] + dx[:, :n_on]
             with torch.no_grad():
-                q = moved.detach().reshape(-1, 3).cpu().numpy()
-                idx = self.tree.query(q, workers=-1 if q.shape[0] > 50000 else 1)[1]
-            nearest = self.nominal[torch.from_numpy(idx).to(self.device)].reshape(moved.shape)
+                if near is not None:
+                    idx_t = near(moved.detach(), dx[:, :n_on].detach().norm(dim=-1))
+                else:
+                    q = moved.detach().reshape(-1, 3).cpu().numpy()
+                    idx = self.tree.query(q, workers=-1 if q.shape[0] > 50000 else 1)[1]
+                    idx_t = torch.from_numpy(idx).to(self.device).reshape(moved.shape[:2])
+            nearest = self.nominal[idx_t]
             sq = (moved - nearest).pow(2).sum(dim=-1)
             terms["correspondence"] = sq.mean(dim=1)
         if need_g:
@@ -1112,24 +1282,6 @@ class ObjectCodeResult:
         return self.losses[-1]
 
 
-def _off_surface(
-    points: np.ndarray, normals: np.ndarray, n: int, rng: np.random.Generator, tree: cKDTree, sigma: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Off-surface samples of a nominal cloud: half near (Gaussian along a jittered normal), half uniform;
-    signed distance = distance to the nearest cloud point, signed by that point's normal."""
-    k_near = n // 2
-    i = rng.integers(0, points.shape[0], k_near)
-    direction = normals[i] + rng.normal(0.0, 0.3, (k_near, 3))
-    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
-    near = points[i] + rng.normal(0.0, sigma, (k_near, 1)) * direction
-    far = rng.uniform(-1.0, 1.0, (n - k_near, 3))
-    q = np.concatenate([near, far]).astype(np.float32)
-    d, j = tree.query(q)
-    sign = np.sign(((q - points[j]) * normals[j]).sum(axis=1))
-    sign[sign == 0] = 1.0
-    return q, (d * sign).astype(np.float32)
-
-
 def infer_object_code(
     model: Virdo,
     points: Any,
@@ -1152,7 +1304,8 @@ def infer_object_code(
     Adam on ``alpha`` (initialised ``N(0, init_std^2)``, the paper's N(0, 0.01)) minimizing L_nominal (Eq. 1
     plus lambda_1 ||alpha|| and lambda_2 ||Psi_o(alpha)||, :func:`virdo.losses.nominal_loss`'s terms and
     weights). ``points``/``normals`` ``(Ns, 3)``: the nominal cloud (normalized); ``off_points``/``off_sdf``:
-    signed-distance samples, derived from the cloud when not given (nearest point, signed by its normal).
+    signed-distance samples, derived from the cloud when not given (as training derives them,
+    :func:`virdo.dataset.signed_distance_samples`: half near the surface, half uniform in the box).
     Each step draws ``n_on`` + ``n_off`` of them.
     """
     w = weights or LossWeights()
@@ -1170,7 +1323,17 @@ def infer_object_code(
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-9)
     rng = np.random.default_rng(seed)
     if off_points is None:
-        off_p, off_s = _off_surface(pts, nrm, max(n_off * 4, 1), rng, cKDTree(pts), near_sigma)
+        from virdo.dataset import signed_distance_samples
+
+        n_samples = max(n_off * 4, 2)
+        off_p, off_s = signed_distance_samples(
+            pts.astype(np.float64),
+            nrm.astype(np.float64),
+            rng,
+            n_samples // 2,
+            n_samples - n_samples // 2,
+            near_sigma,
+        )
     else:
         off_p = np.asarray(off_points, dtype=np.float32)
         off_s = np.asarray(off_sdf, dtype=np.float32)

@@ -3,12 +3,14 @@ pose composition, object-code inference."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from protocols.base import apply_action as protocol_apply_action
@@ -22,6 +24,7 @@ from virdo.filter import (
     RefineConfig,
     RefineEngine,
     _native_bf16,
+    _NearestNominal,
     apply_action,
     infer_object_code,
     particle_weights,
@@ -170,6 +173,65 @@ def test_engine_sdf_and_gradients_match_autograd_double_backward(dtype: str) -> 
         pts, eng.deform_weights(model.force_code(f[None].expand(n, 6), c0, p[None].expand(n, -1))), False
     )
     assert torch.allclose(s2, s.detach(), atol=1e-6) and torch.equal(g2, torch.zeros_like(g2))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_refine_split_over_threads_matches_one_thread(dtype: str, data) -> None:
+    """Chunks of particles on two threads (one intra-op thread each) give the single-thread result, and the
+    caller's thread count is left as it was."""
+    if dtype == "bfloat16" and not _native_bf16(torch.device("cpu")):
+        pytest.skip("no native bfloat16 on this CPU")
+    torch.manual_seed(0)
+    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
+    model = Virdo(cfg).eval()
+    for q in model.parameters():
+        q.requires_grad_(False)
+    step = data.test_trajectories[0].steps[1]
+    obj = data.objects[step.object_index]
+    c0 = torch.from_numpy(np.random.default_rng(0).normal(0, 0.05, (7, cfg.contact_dim)).astype(np.float32))
+    rcfg = RefineConfig(epochs=3, points=64, chunk=2, dtype=dtype)  # 7 particles: 4 chunks
+    out = {}
+    for split in (False, True):
+        eng = RefineEngine(model, model.object_code(0), obj.points, rcfg, np.random.default_rng(3))
+        eng.split_particles = split
+        torch.set_num_threads(2)
+        try:
+            out[split] = eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals)
+            assert torch.get_num_threads() == 2
+        finally:
+            torch.set_num_threads(1)
+    tol = 1e-6 if dtype == "float32" else 1e-3
+    assert torch.allclose(out[True].particles, out[False].particles, atol=tol, rtol=0)
+    assert torch.allclose(out[True].loss, out[False].loss, atol=tol, rtol=tol)
+    assert set(out[True].terms) == set(out[False].terms)
+
+
+def test_nearest_nominal_candidates_are_exact() -> None:
+    """The per-epoch candidate search gives the k-d tree's nearest point, also for large corrections
+    (which fall back to the tree)."""
+    rng = np.random.default_rng(0)
+    nominal = rng.normal(size=(500, 3)).astype(np.float32)
+    x = rng.normal(size=(60, 3)).astype(np.float32)
+    tree = cKDTree(nominal)
+    near = _NearestNominal(tree, torch.from_numpy(nominal), torch.from_numpy(x), k=8)
+    for scale in (0.01, 0.3, 2.0):
+        dx = torch.from_numpy(rng.normal(0.0, scale, (4, 60, 3)).astype(np.float32))
+        moved = torch.from_numpy(x)[None] + dx
+        idx = near(moved, dx.norm(dim=-1))
+        got = (moved - torch.from_numpy(nominal)[idx]).norm(dim=-1)
+        ref = torch.from_numpy(tree.query(moved.reshape(-1, 3).numpy())[0].astype(np.float32)).reshape(4, 60)
+        assert torch.allclose(got, ref, atol=1e-6, rtol=0), scale
+    few = _NearestNominal(cKDTree(nominal[:5]), torch.from_numpy(nominal[:5]), torch.from_numpy(x), k=8)
+    assert torch.isinf(few.radius).all()  # every point is a candidate: always exact
+
+
+def test_chunks_cover_the_particles_evenly() -> None:
+    assert RefineEngine._chunks(40, 8) == [(0, 8), (8, 16), (16, 24), (24, 32), (32, 40)]
+    two = RefineEngine._chunks(40, 8, 2)  # a multiple of the workers, near-equal sizes
+    assert len(two) == 6 and two[0][0] == 0 and two[-1][1] == 40
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(two))
+    assert {b - a for a, b in two} == {6, 7}
+    assert RefineEngine._chunks(1, 8, 2) == [(0, 1)]
 
 
 def test_refine_lowers_the_geometry_loss_of_every_particle(trained: Virdo, data) -> None:
