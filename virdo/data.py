@@ -136,6 +136,9 @@ class StepData:
             taken after observing step ``t``, is ``steps[t + 1].action``.
         viewpoint: ``(3,)`` the scanner's position in the same normalized frame, or ``None``. Free-space
             supervision is drawn along the rays towards it; without it, along the (camera-facing) normals.
+        true_surface: ``(K, 3)`` points of the *full* deformed surface (ground truth, e.g. from
+            :func:`synthetic_training_data` with ``truth_points``), or ``None``. Only for measuring accuracy;
+            training never reads it.
     """
 
     object_index: int
@@ -147,6 +150,7 @@ class StepData:
     pose: np.ndarray
     action: np.ndarray
     viewpoint: np.ndarray | None = None
+    true_surface: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         who = f"step {self.step} of trajectory {self.trajectory} (object {self.object_index})"
@@ -176,6 +180,8 @@ class StepData:
         self.action = _array(action, f"{who} action", (action.shape[0],))
         if self.viewpoint is not None:
             self.viewpoint = _array(self.viewpoint, f"{who} viewpoint", (3,))
+        if self.true_surface is not None:
+            self.true_surface = _array(self.true_surface, f"{who} true_surface", (None, 3), min_rows=1)
 
 
 @dataclass
@@ -388,17 +394,64 @@ class SupervisionConfig:
       (the normal when the step has no viewpoint), ``t`` uniform in ``ray_range``; the signed distance is the
       distance to the nearest cloud point (an upper bound of the true distance, exact when the closest surface
       is the visible one; the loss clips it at delta anyway).
-    - ``uniform``: uniform points in ``[-1, 1]^3`` without a signed distance (``off_mask = 0``): they enter
-      only the minimum-correction term, where the deformation field needs no target.
+    - ``uniform``: points without a derived signed distance of their own: a fraction ``shell`` of them
+      around the cloud (a cloud point plus isotropic Gaussian noise of std ``shell_std``, like the nominal
+      shapes' near-surface points); of the rest a fraction ``local`` uniform in the cloud's bounding box
+      grown by ``box_margin`` on every side, the others uniform in ``[-1, 1]^3`` (all clipped to it). The
+      object fills a small part of the normalized box; most of ``[-1, 1]^3`` is trivially free, while the
+      free space right next to the object (e.g. beyond a blade's unobserved tip face, where D sliding along
+      the blade would extend it) needs the samples. With ``carve`` (default) each is tested against the
+      scan's visibility (*space carving*): seen from the scanner, a point whose line of sight reaches no
+      cloud point (the ray passed the object and saw the background) or that lies at least ``carve_margin``
+      in front of the nearest observed surface along its line of sight is *known free space* and gets the
+      distance to the nearest cloud point as its signed distance (positive; the same upper bound as the ray
+      points). Points behind the observed surface (inside the object or in its shadow) and points within
+      ``carve_margin`` of the cloud are *unobserved* (``off_mask = 0``). Without ``carve`` no uniform point
+      carries a signed distance (the behaviour before this option).
+    - ``shadow`` (default on): an unobserved uniform point far outside the *nominal* shape still gets a lower
+      bound of its signed distance (``off_lower``; the loss penalizes only an SDF below it). The deformed
+      surface lies within U of the nominal one, U the largest displacement; so a point with nominal signed
+      distance s_nom > U is outside the deformed object, at distance >= s_nom - U. U is estimated from the
+      data: ``shadow_slack`` times the largest (over the sampler's steps) 99th percentile of the cloud
+      points' distances to the nominal surface (which sees only the displacement's normal part, hence the
+      slack). Nominal distances come from the nominal surface points (nearest point, signed by its
+      normal). Everything else stays unbounded (``off_lower = -inf``: minimum correction only).
+
+    **Why carve** (reading of Eq. 3): the paper's Omega is "the 3D querying space" with a target s* for
+    every point; a deformed step only has a partial cloud, so s* is known only where the scan observed it.
+    Trained on near-surface targets alone, D is free away from the cloud and maps free space onto the
+    nominal surface: phantom surfaces. On the synthetic paddles (``bench/filter.py --chamfer``) estimation
+    Chamfer x1e3 was 10.3 against 2.4 for the rigid nominal shape, 9.6 of it reconstruction -> truth; the
+    phantom was mostly the blade continued beyond its tip to the box boundary (D slides the blade along
+    itself, |D| ~0.3 there; both end faces are unobserved, so nothing near the cloud objects). Line of
+    sight is what the scan does observe about free space (beyond the tip it is free), so it is the
+    supervision we add; with it (and lambda_5 of :data:`virdo.train.TRAIN_MIN_CORRECTION`) the same
+    benchmark gave 2.25 (other sampling fractions tried gave 2.5-3.0: the number carries roughly +-0.4
+    of spread from one training run to the next).
+
+    The line of sight: from ``StepData.viewpoint`` (perspective), or, for steps without one, orthographic
+    along the mean of the cloud's camera-facing normals (a scanner far away in that direction). A line of
+    sight "reaches" a cloud point when their directions (perspective) or their positions across the view
+    direction (orthographic) are within ``carve_radius`` times the cloud's median point spacing (at the
+    cloud's median range), so sparse sampling does not open false holes.
     """
 
     eps_out: float = 0.01
     eps_in: float = 0.005
     ray_range: tuple[float, float] = (0.02, 0.3)
-    near_out: float = 0.3
-    near_in: float = 0.2
-    ray: float = 0.3
-    uniform: float = 0.2
+    near_out: float = 0.2
+    near_in: float = 0.15
+    ray: float = 0.25
+    uniform: float = 0.4
+    carve: bool = True
+    carve_radius: float = 4.0
+    carve_margin: float = 0.03
+    shell: float = 0.3
+    shell_std: float = 0.05
+    local: float = 0.6
+    box_margin: float = 0.3
+    shadow: bool = True
+    shadow_slack: float = 1.5
 
     def __post_init__(self) -> None:
         fr = (self.near_out, self.near_in, self.ray, self.uniform)
@@ -408,6 +461,22 @@ class SupervisionConfig:
             )
         if self.eps_out <= 0 or self.eps_in <= 0:
             raise ValueError(f"eps_out and eps_in must be > 0, got {self.eps_out}, {self.eps_in}")
+        if not isinstance(self.carve, bool) or not isinstance(self.shadow, bool):
+            raise ValueError(f"carve and shadow must be true or false, got {self.carve!r}, {self.shadow!r}")
+        if not self.shadow_slack >= 1.0:
+            raise ValueError(
+                f"shadow_slack must be >= 1 (a factor on the displacement bound), got {self.shadow_slack}"
+            )
+        if not 0 <= self.shell <= 1 or not 0 <= self.local <= 1:
+            raise ValueError(f"shell and local must be fractions in [0, 1], got {self.shell}, {self.local}")
+        if not self.shell_std > 0 or not self.box_margin >= 0:
+            raise ValueError(
+                f"need shell_std > 0 and box_margin >= 0, got {self.shell_std}, {self.box_margin}"
+            )
+        if not self.carve_radius > 0 or not self.carve_margin >= 0:
+            raise ValueError(
+                f"need carve_radius > 0 and carve_margin >= 0, got {self.carve_radius}, {self.carve_margin}"
+            )
         lo, hi = self.ray_range
         if not 0 < lo <= hi:
             raise ValueError(f"ray_range must be 0 < lo <= hi, got {self.ray_range}")
@@ -426,6 +495,58 @@ class SupervisionConfig:
         return a, b, c, max(0, n_off - a - b - c)
 
 
+class _LineOfSight:
+    """Which points a partial scan saw as free space (see :class:`SupervisionConfig`, ``carve``).
+
+    Perspective from ``viewpoint``: a cloud point is ``(direction, range)`` from the scanner; orthographic
+    (no viewpoint): ``(position across the view direction, depth along it)``. A query point is free when no
+    cloud point lies within the footprint of its line of sight, or when it is at least ``margin`` nearer
+    to the scanner than the nearest cloud point within the footprint.
+    """
+
+    _K = 16  # cloud points looked at per line of sight
+
+    def __init__(self, cloud: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None, radius: float):
+        c = cloud.astype(np.float64)
+        if viewpoint is not None:
+            self.view = viewpoint.astype(np.float64)
+            self.frame = None
+        else:
+            d = normals.astype(np.float64).mean(axis=0)
+            if np.linalg.norm(d) < 1e-6:  # normals cancel out: no consistent scanner side
+                d = np.array([0.0, 0.0, 1.0])
+            d /= np.linalg.norm(d)
+            e1 = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+            e1 /= np.linalg.norm(e1)
+            self.view = None
+            self.frame = np.stack([e1, np.cross(d, e1), d])  # rows: across, across, towards the scanner
+        keys, self.depth = self._project(c)
+        spacing = float(np.median(cKDTree(c).query(c, k=2)[0][:, 1])) if c.shape[0] > 1 else 0.05
+        scale = float(np.median(self.depth)) if self.view is not None else 1.0
+        self.radius = radius * max(spacing, 1e-4) / max(scale, 1e-6)
+        self.tree = cKDTree(keys)
+
+    def _project(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.view is not None:
+            v = x - self.view
+            r = np.linalg.norm(v, axis=1)
+            return v / np.maximum(r, 1e-12)[:, None], r
+        q = x @ self.frame.T
+        return q[:, :2], -q[:, 2]  # depth grows away from the scanner
+
+    def free(self, x: np.ndarray, margin: float) -> np.ndarray:
+        """``(N,)`` bool: the scan observed ``x (N, 3)`` as free space."""
+        if x.shape[0] == 0:
+            return np.zeros(0, dtype=bool)
+        keys, depth = self._project(x.astype(np.float64))
+        k = min(self._K, self.depth.shape[0])
+        dist, idx = self.tree.query(keys, k=k, distance_upper_bound=self.radius)
+        dist, idx = dist.reshape(x.shape[0], k), idx.reshape(x.shape[0], k)
+        hit = np.isfinite(dist)
+        nearest = np.where(hit, self.depth[np.minimum(idx, self.depth.shape[0] - 1)], np.inf).min(axis=1)
+        return depth < nearest - margin
+
+
 @dataclass
 class WindowBatch:
     """Stage-2 batch of B windows of T = w + 1 consecutive steps.
@@ -437,6 +558,8 @@ class WindowBatch:
         next_wrench: ``(B, T, 6)`` measured f_{t+1}; pred_mask ``(B, T)`` 1 where step t+1 exists.
         on_points / on_normals: ``(B, T, Ns, 3)`` cloud samples (signed distance 0) and their normals.
         off_points: ``(B, T, No, 3)``, off_sdf ``(B, T, No)``, off_mask ``(B, T, No)`` (1 = supervised).
+        off_lower: ``(B, T, No)`` lower bounds of the signed distance of unsupervised points (``-inf``: none;
+            see ``SupervisionConfig.shadow``), or ``None`` (no bounds).
         nominal: ``(B, Nr, 3)`` nominal surface points of the object (target of the correspondence term).
     """
 
@@ -453,9 +576,15 @@ class WindowBatch:
     off_sdf: Tensor
     off_mask: Tensor
     nominal: Tensor
+    off_lower: Tensor | None = None
 
     def to(self, device: torch.device | str) -> WindowBatch:
-        return WindowBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return WindowBatch(
+            **{
+                f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                for f in fields(self)
+            }
+        )
 
     @property
     def num_points(self) -> int:
@@ -493,6 +622,9 @@ class WindowSampler:
             (j, t0) for j, tr in enumerate(self.trajectories) for t0 in range(len(tr) - horizon)
         ]
         self._trees: dict[tuple[int, int, int], cKDTree] = {}
+        self._sight: dict[tuple[int, int, int], _LineOfSight] = {}
+        self._nominal_trees: dict[int, cKDTree] = {}
+        self.displacement_bound = self._displacement_bound() if supervision.shadow else math.inf
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -504,9 +636,39 @@ class WindowSampler:
             tree = self._trees[key] = cKDTree(s.cloud)
         return tree
 
+    def _nominal_tree(self, obj: int) -> cKDTree:
+        tree = self._nominal_trees.get(obj)
+        if tree is None:
+            tree = self._nominal_trees[obj] = cKDTree(self.data.objects[obj].points)
+        return tree
+
+    def _nominal_sdf(self, obj: int, x: np.ndarray) -> np.ndarray:
+        """Signed distance to the nominal surface points (nearest point, sign from its outward normal)."""
+        o = self.data.objects[obj]
+        d, k = self._nominal_tree(obj).query(x)
+        side = np.sign(((x - o.points[k]) * o.normals[k]).sum(axis=1))
+        return (np.where(side == 0, 1.0, side) * d).astype(np.float32)
+
+    def _displacement_bound(self) -> float:
+        """U of ``SupervisionConfig.shadow``: slack x the largest per-step 99th percentile cloud offset."""
+        worst = 0.0
+        for tr in self.trajectories:
+            for s in tr.steps:
+                d = self._nominal_tree(s.object_index).query(s.cloud)[0]
+                worst = max(worst, float(np.quantile(d, 0.99)))
+        return self.supervision.shadow_slack * worst if worst > 0 else math.inf
+
+    def _line_of_sight(self, s: StepData) -> _LineOfSight:
+        key = (s.object_index, s.trajectory, s.step)
+        sight = self._sight.get(key)
+        if sight is None:
+            sight = _LineOfSight(s.cloud, s.normals, s.viewpoint, self.supervision.carve_radius)
+            self._sight[key] = sight
+        return sight
+
     def _step_points(
         self, s: StepData, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         sup = self.supervision
         m = s.cloud.shape[0]
         k = _pick(rng, m, self.n_on)
@@ -526,13 +688,31 @@ class WindowSampler:
         t = rng.uniform(sup.ray_range[0], sup.ray_range[1], size=(n_ray, 1))
         p_ray = (base + t * ray).astype(np.float32)
         d_ray = self._tree(s).query(p_ray)[0].astype(np.float32) if n_ray else np.zeros(0, np.float32)
-        p_uni = rng.uniform(-1.0, 1.0, size=(n_uni, 3)).astype(np.float32)
+        n_shell = round(sup.shell * n_uni)
+        k = rng.integers(0, m, size=n_shell)
+        p_shell = s.cloud[k] + rng.normal(0.0, sup.shell_std, size=(n_shell, 3))
+        n_local = round(sup.local * (n_uni - n_shell))
+        lo = np.maximum(s.cloud.min(axis=0) - sup.box_margin, -1.0)
+        hi = np.minimum(s.cloud.max(axis=0) + sup.box_margin, 1.0)
+        p_local = rng.uniform(lo, hi, size=(n_local, 3))
+        p_box = rng.uniform(-1.0, 1.0, size=(n_uni - n_shell - n_local, 3))
+        p_uni = np.clip(np.concatenate([p_shell, p_local, p_box]), -1.0, 1.0).astype(np.float32)
+        d_uni = np.zeros(n_uni, np.float32)
+        m_uni = np.zeros(n_uni, np.float32)
+        if sup.carve and n_uni:
+            d = self._tree(s).query(p_uni)[0].astype(np.float32)
+            free = self._line_of_sight(s).free(p_uni, sup.carve_margin) & (d >= sup.carve_margin)
+            d_uni[free], m_uni[free] = d[free], 1.0
+        l_uni = np.full(n_uni, -np.inf, np.float32)
+        if sup.shadow and n_uni and math.isfinite(self.displacement_bound):
+            s_nom = self._nominal_sdf(s.object_index, p_uni) - self.displacement_bound
+            bounded = (m_uni == 0) & (s_nom > 0)
+            l_uni[bounded] = s_nom[bounded]
+        lower = np.concatenate([np.full(n_out + n_in + n_ray, -np.inf, np.float32), l_uni])
         off = np.concatenate([p_out, p_in, p_ray, p_uni]).astype(np.float32)
-        sdf = np.concatenate(
-            [np.full(n_out, sup.eps_out), np.full(n_in, -sup.eps_in), d_ray, np.zeros(n_uni)]
-        ).astype(np.float32)
-        mask = np.concatenate([np.ones(n_out + n_in + n_ray), np.zeros(n_uni)]).astype(np.float32)
-        return on, nrm, off, sdf, mask
+        sdf = np.concatenate([np.full(n_out, sup.eps_out), np.full(n_in, -sup.eps_in), d_ray, d_uni])
+        mask = np.concatenate([np.ones(n_out + n_in + n_ray), m_uni])
+        return on, nrm, off, sdf.astype(np.float32), mask.astype(np.float32), lower
 
     def sample(self, window_ids: Sequence[int], rng: np.random.Generator) -> WindowBatch:
         T = self.horizon + 1
@@ -551,7 +731,7 @@ class WindowSampler:
             cols["object_index"].append(np.int64(first.object_index))
             cols["contact_index"].append(np.int64(self.contact_rows[key]))
             per: dict[str, list[np.ndarray]] = {
-                k: [] for k in ("w", "p", "a", "nw", "pm", "on", "nr", "of", "sd", "mk")
+                k: [] for k in ("w", "p", "a", "nw", "pm", "on", "nr", "of", "sd", "mk", "lo")
             }
             for t in range(t0, t0 + T):
                 s = tr.steps[t]
@@ -561,8 +741,8 @@ class WindowSampler:
                 per["a"].append(nxt.action if nxt is not None else np.zeros_like(s.action))
                 per["nw"].append(nxt.wrench if nxt is not None else np.zeros(6, np.float32))
                 per["pm"].append(np.float32(nxt is not None))
-                on, nrm, off, sdf, mask = self._step_points(s, rng)
-                for k, v in zip(("on", "nr", "of", "sd", "mk"), (on, nrm, off, sdf, mask), strict=True):
+                pts = self._step_points(s, rng)
+                for k, v in zip(("on", "nr", "of", "sd", "mk", "lo"), pts, strict=True):
                     per[k].append(v)
             for name, k in (
                 ("wrench", "w"),
@@ -575,6 +755,7 @@ class WindowSampler:
                 ("off_points", "of"),
                 ("off_sdf", "sd"),
                 ("off_mask", "mk"),
+                ("off_lower", "lo"),
             ):
                 cols[name].append(np.stack(per[k]))
             obj = self.data.objects[first.object_index]
@@ -698,6 +879,7 @@ def synthetic_training_data(
     off_points: int = 8000,
     cloud_points: int = 600,
     seed: int = 0,
+    truth_points: int = 0,
 ) -> TrainingData:
     """Analytic paddles (box blade + capsule handle) pressed on a fake table, with exact nominal SDFs.
 
@@ -706,7 +888,15 @@ def synthetic_training_data(
     the force is ``stiffness * depth`` (plus friction-like tangential parts), the torque ``r x F`` about the
     sensor, and the blade bends by ``bend_per_newton * Fz`` (see ``_Paddle.bend``). Partial clouds are the
     deformed surface points facing a fixed viewpoint, with 2e-3 noise. Deterministic in ``seed``.
+
+    ``truth_points > 0`` also gives every step its ground truth, ``StepData.true_surface``: that many
+    area-uniform points of the *whole* deformed surface (no occlusion, no noise), bent by the step's exact
+    press force (the recorded ``F_z`` carries 0.02 N of noise). They come from a separate random stream
+    (seeded by ``seed``, object, trajectory and step), so everything else is the same as with
+    ``truth_points = 0``.
     """
+    if not isinstance(truth_points, int) or isinstance(truth_points, bool) or truth_points < 0:
+        raise ValueError(f"truth_points must be an integer >= 0, got {truth_points!r}")
     rng = np.random.default_rng(seed)
     shapes = _paddles(num_objects, rng)
     objects: list[ObjectData] = []
@@ -745,8 +935,24 @@ def synthetic_training_data(
             k = _pick(rng, q.shape[0], cloud_points)
             cloud = np.clip(q[k] + rng.normal(0, 2e-3, (k.shape[0], 3)), -1, 1)
             quat = rot.as_quat()  # x, y, z, w
+            true_surface = None
+            if truth_points:
+                truth_rng = np.random.default_rng([seed, 1, obj, traj, t])
+                p_true, n_true = sh.surface(truth_points, truth_rng)
+                true_surface = sh.bend(p_true, n_true, sh.bend_per_newton * fz)[0]
             out.append(
-                StepData(obj, traj, t, cloud, qn[k], wrench, np.concatenate([pos, quat]), action, viewpoint)
+                StepData(
+                    obj,
+                    traj,
+                    t,
+                    cloud,
+                    qn[k],
+                    wrench,
+                    np.concatenate([pos, quat]),
+                    action,
+                    viewpoint,
+                    true_surface,
+                )
             )
         return TrajectoryData(out)
 

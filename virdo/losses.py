@@ -45,9 +45,24 @@ Readings where the paper is ambiguous (each configurable, :class:`LossOptions` o
    ``chamfer_distance`` the original code used. ``"symmetric"`` adds the nominal -> P direction.
 6. **delta** (not in the table) is 0.3, the original code's clip. Eq. 3's misplaced parenthesis is read as
    ``clip(O(x + D(x)), delta)``. Omega for the SDF regression is every point with a signed distance (cloud
-   points with s* = 0 and the derived off-surface points); Omega for the minimum correction also includes the
-   unsupervised uniform points (``off_mask = 0``). ``||D(x)||`` is each point's Euclidean norm.
+   points with s* = 0 and the off-surface points derived from the scan, including the free space its lines
+   of sight carve, :class:`virdo.data.SupervisionConfig`) plus the bounded points of reading 9; Omega for
+   the minimum correction also includes the unsupervised points (``off_mask = 0``). ``||D(x)||`` is each
+   point's Euclidean norm.
 7. **L_pred is the Euclidean norm of the 6-D wrench error** in physical units (N and N*m mixed), as written.
+8. **lambda_10 ||c_t|| is measured against the filter's prior** (``contact_prior_std = 0.01``): the term is
+   ``mean(c^2) / sigma^2``, the auto-decoder's Gaussian prior c ~ N(0, sigma^2) (DeepSDF's 1/sigma^2 ||z||^2)
+   with sigma the std of Alg. 1's N(0, 0.01) (read as std, see :mod:`virdo.filter`). The plain mean square
+   with lambda_10 = 10 is ~1e-2 against L_geo's ~1e2-1e3 and has no effect: the learned latents spread with
+   std 0.05-0.1 (measured on the synthetic paddles), 5-10 prior stds, where the filter's particles
+   (initialised, explored and perturbed with std 0.01) rarely go. The scale of c is arbitrary to F and A
+   (their first layer can absorb any factor), so tying it to the prior costs no expressiveness. ``None``
+   gives reading 2 unscaled. The same term covers the predicted c_hat of later window steps, so A's
+   predictions stay on the prior's scale too.
+9. **Unobserved points with a known lower bound** (``WindowBatch.off_lower``, see
+   :class:`virdo.data.SupervisionConfig` ``shadow``): the target s* is only known to be >= the bound, so
+   they enter the signed distance regression one-sided, ``max(0, clip(lower) - clip(O(x + D(x))))``, in
+   the same mean as the supervised points (and with lambda_8).
 
 Terms in the returned dict are *unweighted* (averaged over the batch; stage-2 terms summed over the horizon);
 ``"total"`` is the weighted sum that is optimized.
@@ -116,10 +131,16 @@ class LossOptions:
     regularizer: Literal["mean_square", "l2"] = "mean_square"
     normal_similarity: Literal["cosine", "dot"] = "cosine"
     chamfer: Literal["one_sided", "symmetric"] = "one_sided"
+    contact_prior_std: float | None = 0.01
 
     def __post_init__(self) -> None:
         if not self.delta > 0:
             raise ValueError(f"LossOptions.delta must be > 0, got {self.delta!r}")
+        v = self.contact_prior_std
+        if v is not None and (
+            isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < float("inf")
+        ):
+            raise ValueError(f"LossOptions.contact_prior_std must be None or a finite number > 0, got {v!r}")
         for name, allowed in (
             ("point_reduction", ("mean", "sum")),
             ("regularizer", ("mean_square", "l2")),
@@ -276,6 +297,40 @@ def nominal_loss(
 # ------------------------------------------------------------------------------------------------------------
 
 
+def _sdf_regression(
+    s_on: Tensor,
+    s_off: Tensor,
+    target: Tensor,
+    mask: Tensor,
+    lower: Tensor | None,
+    delta: float,
+    reduction: str,
+) -> Tensor:
+    """Eq. 3's clipped SDF regression (B,): cloud points (s* = 0) and supervised off-surface points (``mask``)
+    with ``|clip(s) - clip(s*)|``; unsupervised points with a finite lower bound (``lower``, reading 9) with
+    the one-sided ``max(0, clip(lower) - clip(s))``. One mean over all these points."""
+    pred = torch.cat([s_on, s_off], dim=1)
+    full_target = torch.cat([torch.zeros_like(s_on), target], dim=1)
+    weight = torch.cat([torch.ones_like(s_on), mask], dim=1)
+    err = (pred.clamp(-delta, delta) - full_target.clamp(-delta, delta)).abs() * weight
+    if lower is not None:
+        bounded = torch.isfinite(lower) & (mask == 0)
+        lo = torch.where(bounded, lower, torch.zeros_like(lower)).clamp(-delta, delta)
+        hinge = torch.relu(lo - s_off.clamp(-delta, delta)) * bounded
+        err = err + torch.cat([torch.zeros_like(s_on), hinge], dim=1)
+        weight = weight + torch.cat([torch.zeros_like(s_on), bounded.to(weight.dtype)], dim=1)
+    s = err.sum(dim=1)
+    return s / weight.sum(dim=1).clamp_min(1.0) if reduction == "mean" else s
+
+
+def _prior_scale(options: LossOptions) -> float:
+    """Divisor of the contact regularizer (reading 8): sigma^2 for the mean square, sigma for the L2 norm."""
+    sigma = options.contact_prior_std
+    if sigma is None:
+        return 1.0
+    return float(sigma) ** 2 if options.regularizer == "mean_square" else float(sigma)
+
+
 def _repeat_params(params: HypoParams, t: int) -> HypoParams:
     return {k: v.repeat_interleave(t, dim=0) for k, v in params.items()}
 
@@ -315,7 +370,7 @@ def dynamics_loss(
     x_off = batch.off_points.reshape(b * T, -1, 3)
     s_off, dx_off = model.deformed_sdf(x_off, alpha_all, z_all, obj_params, def_params)
     off_mask = batch.off_mask.reshape(b * T, -1)
-    ones = torch.ones_like(s_on)
+    lower = None if batch.off_lower is None else batch.off_lower.reshape(b * T, -1)
     nominal = batch.nominal.repeat_interleave(T, dim=0)
 
     per_step = {  # each (B*T,)
@@ -324,15 +379,11 @@ def dynamics_loss(
         "normal_aligning": normal_alignment(
             g_on, batch.on_normals.reshape(b * T, -1, 3), options.normal_similarity, red
         ),
-        "sdf_regression": clamped_sdf_error(
-            torch.cat([s_on, s_off], dim=1),
-            torch.cat([torch.zeros_like(s_on), batch.off_sdf.reshape(b * T, -1)], dim=1),
-            options.delta,
-            torch.cat([ones, off_mask], dim=1),
-            red,
+        "sdf_regression": _sdf_regression(
+            s_on, s_off, batch.off_sdf.reshape(b * T, -1), off_mask, lower, options.delta, red
         ),
         "force_code": code_regularizer(z_all, options.regularizer),
-        "contact": code_regularizer(c_all, options.regularizer),
+        "contact": code_regularizer(c_all, options.regularizer) / _prior_scale(options),
         "deform_hyper": hyper_regularizer(def_params, options.regularizer),
     }
     terms = {k: v.reshape(b, T).sum(dim=1).mean() for k, v in per_step.items()}

@@ -83,6 +83,7 @@ __all__ = [
     "METRICS_NAME",
     "PLOT_NAME",
     "PRESETS",
+    "TRAIN_MIN_CORRECTION",
     "NonFiniteLossError",
     "StageConfig",
     "TrainConfig",
@@ -110,6 +111,18 @@ class NonFiniteLossError(TrainingError):
 # ------------------------------------------------------------------------------------------------------------
 # Configuration
 # ------------------------------------------------------------------------------------------------------------
+
+
+TRAIN_MIN_CORRECTION = 3e3
+"""lambda_5 of stage 2 (the table: 1e2). With partial clouds the minimum correction is the only term that
+constrains D where no scan looked: the deformation has a null space there (sliding the blade of a spatula
+along itself keeps every observed point on the surface and only moves its unobserved tip face), and with
+lambda_5 = 1e2 against lambda_8 = 3e6 the trained D drifts into it, extending the tip into free space.
+Measured on the synthetic paddles (tiny preset, 30 stage-2 epochs, free-space supervision of
+:class:`virdo.data.SupervisionConfig`): estimation Chamfer x1e3 2.74 with 1e3, 2.25 with 3e3, 2.80 with 1e4
+(rigid body 2.44). Only training uses it; the filter's Refine keeps the table's weights
+(``RefineConfig.weights``). A run's weights are stored in its checkpoint (``train_config``), so runs
+written before keep theirs."""
 
 
 @dataclass(frozen=True)
@@ -141,6 +154,8 @@ class TrainConfig:
             replaced from the data).
         stage1 / stage2: schedules of pretraining and dynamics training.
         weights / loss: the lambda table and the readings of the paper's equations (:mod:`virdo.losses`).
+            One deviation from the table (:data:`TRAIN_MIN_CORRECTION`): stage 2 trains with lambda_5 =
+            3e3 instead of 1e2, see below.
         supervision: how deformed steps get signed distances from their partial clouds.
         n_on / n_off: on- and off-surface points per shape or step (paper: 2000 / 20000).
         n_nominal: nominal points per window for the correspondence term.
@@ -155,7 +170,7 @@ class TrainConfig:
     model: VirdoConfig = field(default_factory=VirdoConfig)
     stage1: StageConfig = field(default_factory=lambda: StageConfig(200, 4, 1e-4, 50))
     stage2: StageConfig = field(default_factory=lambda: StageConfig(200, 4, 1e-4, 1))
-    weights: LossWeights = field(default_factory=LossWeights)
+    weights: LossWeights = field(default_factory=lambda: LossWeights(min_correction=TRAIN_MIN_CORRECTION))
     loss: LossOptions = field(default_factory=LossOptions)
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
     n_on: int = 2000

@@ -202,3 +202,54 @@ def test_prediction_term_masks_missing_next_steps(data) -> None:
         batch.next_wrench[:, 1] += 100.0  # no step after the trajectory's end: must not matter
         again = dynamics_loss(model, batch, LossWeights(), LossOptions())
     assert again["pred"].item() == pytest.approx(terms["pred"].item())
+
+
+def test_contact_regularizer_is_measured_against_the_filter_prior(data) -> None:
+    """Reading 8: lambda_10's term is mean(c^2) / sigma^2 with sigma = 0.01 (the filter's prior std)."""
+    model = _model(data)
+    batch = _windows(data).sample([0, 1], np.random.default_rng(0))
+    with torch.no_grad():
+        prior = dynamics_loss(model, batch, LossWeights(), LossOptions())["contact"]
+        plain = dynamics_loss(model, batch, LossWeights(), LossOptions(contact_prior_std=None))["contact"]
+        wide = dynamics_loss(model, batch, LossWeights(), LossOptions(contact_prior_std=0.1))["contact"]
+    assert prior.item() == pytest.approx(plain.item() * 1e4, rel=1e-5)
+    assert wide.item() == pytest.approx(plain.item() * 1e2, rel=1e-5)
+    with pytest.raises(ValueError, match="contact_prior_std"):
+        LossOptions(contact_prior_std=0.0)
+
+
+def test_lower_bounds_enter_the_sdf_regression_one_sided(data) -> None:
+    """Reading 9: an unsupervised point with a lower bound costs max(0, clip(lower) - clip(s)), one mean."""
+    model = _model(data)
+    batch = _windows(data).sample([0, 1], np.random.default_rng(0))
+    opts, w = LossOptions(), LossWeights()
+    none = dataclasses.replace(batch, off_lower=None)
+    inf = dataclasses.replace(batch, off_lower=torch.full_like(batch.off_sdf, -float("inf")))
+    with torch.no_grad():
+        base = dynamics_loss(model, none, w, opts)["sdf_regression"]
+        assert dynamics_loss(model, inf, w, opts)["sdf_regression"].item() == pytest.approx(base.item())
+        # Bounds on supervised points are ignored; on unsupervised ones they add their hinge to the mean.
+        free = batch.off_mask == 0
+        assert free.any()
+        high = torch.where(free, torch.full_like(batch.off_sdf, 10.0), torch.full_like(batch.off_sdf, 5.0))
+        bounded = dynamics_loss(model, dataclasses.replace(batch, off_lower=high), w, opts)["sdf_regression"]
+        low = torch.where(free, torch.full_like(batch.off_sdf, -opts.delta), batch.off_sdf)
+        loose = dynamics_loss(model, dataclasses.replace(batch, off_lower=low), w, opts)["sdf_regression"]
+    assert bounded.item() > base.item()
+    assert loose.item() < base.item()  # more points in the mean, none of them costing anything
+    # A bound above delta (so clipped to delta) on every unsupervised point, by hand (horizon 0: one step).
+    single = _windows(data, horizon=0).sample([0, 1], np.random.default_rng(0))
+    single = dataclasses.replace(single, off_lower=torch.where(single.off_mask == 0, 10.0, -float("inf")))
+    with torch.no_grad():
+        got = dynamics_loss(model, single, w, opts)["sdf_regression"]
+        alpha = model.object_codes(single.object_index)
+        c = model.contact_latents(single.contact_index)
+        z = model.force_code(single.wrench[:, 0], c, single.pose[:, 0])
+        s_on, _ = model.deformed_sdf(single.on_points[:, 0], alpha, z)
+        s_off, _ = model.deformed_sdf(single.off_points[:, 0], alpha, z)
+        d, m = opts.delta, single.off_mask[:, 0]
+        err = (s_off.clamp(-d, d) - single.off_sdf[:, 0].clamp(-d, d)).abs() * m
+        hinge = torch.relu(d - s_off.clamp(-d, d)) * (1 - m)
+        n = s_on.shape[1] + single.off_sdf.shape[2]
+        expect = (s_on.clamp(-d, d).abs().sum(1) + err.sum(1) + hinge.sum(1)) / n
+    assert got.item() == pytest.approx(expect.mean().item(), rel=1e-4)

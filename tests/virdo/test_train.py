@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -317,5 +318,91 @@ def test_step_supervision_matches_the_true_signed_distance() -> None:
     assert (true[ray] > 0).all()  # free space between the surface and the scanner
     assert (sdf[ray] >= true[ray] - 2e-3).all()  # the nearest visible point bounds the distance from above
     assert np.median(sdf[ray] - true[ray]) < 0.01
-    assert mask[:-n_uni].all() and not mask[-n_uni:].any()  # uniform points carry no signed distance
+    assert mask[:-n_uni].all()
+    # Uniform points: line of sight carves free space (positive, bounded above by the nearest cloud point);
+    # the rest (inside, in the shadow, near the cloud) stays unsupervised.
+    uni = slice(n_out + n_in + n_ray, None)
+    carved = mask[uni] > 0
+    assert 0.3 < carved.mean() < 1.0
+    # Carving errs only where the cloud has a hole (here: the crease where the handle meets the blade).
+    assert (true[uni][carved] <= 0.0).mean() < 0.005 and true[uni][carved].min() > -0.05
+    outside = true[uni][carved] > 0
+    assert (sdf[uni][carved][outside] >= true[uni][carved][outside] - 2e-3).all()
+    assert (true[uni][~carved] < 0).any()  # points inside the object are never carved
+    # Unobserved points far outside the nominal shape get a lower bound, never above the true distance.
+    lower = b.off_lower[0, 0].numpy()
+    bounded = np.isfinite(lower)
+    assert bounded.any() and not (bounded & (mask > 0)).any()
+    assert (lower[bounded] > 0).all() and (lower[bounded] <= true[bounded] + 2e-3).all()
     assert np.abs(shape.sdf(b.on_points[0, 0].numpy().astype(np.float64))).max() < 1e-5
+    # Without carving and shadow bounds the uniform points carry nothing (the former behaviour).
+    off = dataclasses.replace(sup, carve=False, shadow=False)
+    b0 = WindowSampler(data, [traj], 0, 100, 2000, 100, off, contact_index([traj])).sample([0], rng)
+    assert not b0.off_mask[0, 0, uni].numpy().any() and not torch.isfinite(b0.off_lower).any()
+
+
+def test_line_of_sight_without_viewpoint_uses_the_normals() -> None:
+    """A flat square seen from +z: points above it are free, points below it are not (orthographic)."""
+    from virdo.data import _LineOfSight
+
+    rng = np.random.default_rng(0)
+    cloud = np.c_[rng.uniform(-0.5, 0.5, (2000, 2)), np.zeros(2000)]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    for view in (None, np.array([0.0, 0.0, 3.0])):
+        sight = _LineOfSight(cloud, normals, view, 4.0)
+        above = np.c_[rng.uniform(-0.4, 0.4, (200, 2)), rng.uniform(0.05, 0.5, 200)]
+        below = above * [1, 1, -1]
+        beside = np.c_[
+            rng.uniform(0.7, 0.9, (200, 1)), rng.uniform(-0.4, 0.4, (200, 1)), rng.uniform(-0.5, 0.5, 200)
+        ]
+        assert sight.free(above, 0.02).all()
+        assert not sight.free(below, 0.02).any()
+        assert sight.free(beside, 0.02).mean() > 0.95
+
+
+def test_configs_written_before_the_free_space_options_still_load() -> None:
+    """A train_config dict of an older checkpoint (no carve/shadow/shell fields, no contact prior)."""
+    old = TrainConfig.preset("tiny").to_dict()
+    for k in ("carve", "carve_radius", "carve_margin", "shadow", "shadow_slack", "shell", "shell_std"):
+        del old["supervision"][k]
+    for k in ("local", "box_margin"):
+        del old["supervision"][k]
+    del old["loss"]["contact_prior_std"]
+    old["weights"]["min_correction"] = 100.0
+    cfg = TrainConfig.from_dict(old)
+    assert cfg.weights.min_correction == 100.0 and cfg.supervision.carve
+    assert cfg.loss.contact_prior_std == 0.01
+
+
+def test_synthetic_ground_truth_surfaces() -> None:
+    """``truth_points`` adds the full deformed surface per step and leaves everything else unchanged."""
+    from scipy.spatial import cKDTree
+
+    from virdo.data import _paddles
+
+    plain = synthetic_training_data(1, 1, 1, 3, surface_points=500, off_points=500, cloud_points=300, seed=3)
+    full = synthetic_training_data(
+        1, 1, 1, 3, surface_points=500, off_points=500, cloud_points=300, seed=3, truth_points=2000
+    )
+    shape = _paddles(1, np.random.default_rng(3))[0]
+    pairs = zip(
+        plain.train_trajectories + plain.test_trajectories,
+        full.train_trajectories + full.test_trajectories,
+        strict=True,
+    )
+    for a, b in pairs:
+        for sa, sb in zip(a.steps, b.steps, strict=True):
+            assert sa.true_surface is None and sb.true_surface.shape == (2000, 3)
+            np.testing.assert_array_equal(sa.cloud, sb.cloud)
+            np.testing.assert_array_equal(sa.wrench, sb.wrench)
+            # Undo the known bend: the points lie on the nominal surface.
+            lift = shape.bend_per_newton * sb.wrench[2]  # the recorded F_z: 0.02 N of noise
+            u = np.clip((sb.true_surface[:, 0] - shape.x0) / (shape.x1 - shape.x0), 0, None)
+            back = sb.true_surface.astype(np.float64).copy()
+            back[:, 2] -= lift * u**2
+            assert np.quantile(np.abs(shape.sdf(back)), 0.99) < 2e-3
+            # The partial cloud (2e-3 noise) lies on the true surface; the truth covers more than the cloud.
+            assert np.median(cKDTree(sb.true_surface).query(sb.cloud)[0]) < 0.03
+            assert (cKDTree(sb.cloud).query(sb.true_surface)[0] > 0.05).mean() > 0.2  # the unseen side
+    with pytest.raises(ValueError, match="truth_points"):
+        synthetic_training_data(1, 1, 0, 2, truth_points=-1)
