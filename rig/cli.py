@@ -245,6 +245,9 @@ def eval_cmd(
     max_trajectories: Annotated[
         int | None, typer.Option(help="Evaluate at most this many trajectories per object and split.")
     ] = None,
+    object_code_steps: Annotated[
+        int, typer.Option(help="Gradient steps to infer the object code of each unseen object.")
+    ] = 500,
     device: Annotated[str, typer.Option(help="cpu or cuda (cuda:N).")] = "cpu",
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
@@ -263,6 +266,7 @@ def eval_cmd(
         occlusion=occlusion,
         resolution=resolution,
         max_trajectories=max_trajectories,
+        object_code_steps=object_code_steps,
     )
     out_dir = out or run / "report"
     report = evaluate(

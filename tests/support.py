@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import socket
 
+import numpy as np
+
+from rig import messages as m
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
@@ -25,3 +29,21 @@ def minimal_raw_config(name: str = "test") -> dict:
             "max_angular_speed_rad_s": 1.0,
         },
     }
+
+
+def box_cloud(rng: np.random.Generator, n: int, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on a 4 x 2 x 20 cm box in the wrist frame (z along the tool)."""
+    half = np.array([0.02, 0.01, 0.10])
+    p = rng.uniform(-half, half, size=(n, 3))
+    axis = rng.integers(0, 3, n)
+    sign = rng.choice([-1.0, 1.0], n)
+    p[np.arange(n), axis] = sign * half[axis]
+    nrm = np.zeros((n, 3))
+    nrm[np.arange(n), axis] = sign
+    p[:, 2] += 0.12
+    p[:, 1] += lift * (p[:, 2] - 0.02) ** 2
+    return p, nrm
+
+
+def cloud_message(p: np.ndarray, n: np.ndarray) -> m.PointCloud2:
+    return m.PointCloud2.from_arrays(m.Header.now("wrist"), p.astype(np.float32), normal=n.astype(np.float32))

@@ -250,9 +250,11 @@ def _merge(obj: Any, overrides: Mapping[str, Any], path: str) -> Any:
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
+    # CPU-sized: 40 stage-1 epochs bring a sim spatula's nominal Chamfer x1e3 to 0.4 in about 15 s on one
+    # core (10 epochs: 2.8)
     "tiny": TrainConfig(
         model=VirdoConfig.preset("tiny"),
-        stage1=StageConfig(epochs=10, batch_size=4, lr=1e-3, passes_per_epoch=50),
+        stage1=StageConfig(epochs=40, batch_size=4, lr=1e-3, passes_per_epoch=50),
         stage2=StageConfig(epochs=2, batch_size=4, lr=1e-3, passes_per_epoch=1),
         n_on=500,
         n_off=2000,

@@ -10,28 +10,10 @@ import pytest
 from rig import messages as m
 from rig.errors import RecordingError, SchemaVersionError
 from rig.recorder import TOPIC_NOMINAL, TOPIC_STEPS, EpisodeWriter, write_session_yaml
-from tests.support import minimal_raw_config
+from tests.support import box_cloud, cloud_message, minimal_raw_config
 from virdo.dataset import DatasetOptions, build_training_data
 
 OPTS = DatasetOptions(n_off_near=500, n_off_uniform=200, max_cloud_points=200)
-
-
-def _box_cloud(rng: np.random.Generator, n: int, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Points and outward normals on a 4 x 2 x 20 cm box in the wrist frame (z along the tool)."""
-    half = np.array([0.02, 0.01, 0.10])
-    p = rng.uniform(-half, half, size=(n, 3))
-    axis = rng.integers(0, 3, n)
-    sign = rng.choice([-1.0, 1.0], n)
-    p[np.arange(n), axis] = sign * half[axis]
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), axis] = sign
-    p[:, 2] += 0.12
-    p[:, 1] += lift * (p[:, 2] - 0.02) ** 2
-    return p, nrm
-
-
-def _cloud(p: np.ndarray, n: np.ndarray) -> m.PointCloud2:
-    return m.PointCloud2.from_arrays(m.Header.now("wrist"), p.astype(np.float32), normal=n.astype(np.float32))
 
 
 def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: bool = True) -> Path:
@@ -46,7 +28,7 @@ def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: b
             d, rig_config=cfg, protocol="nominal_scan", parameters={}, seed=0, object_id="spatula_1"
         )
         w = EpisodeWriter(d / "episode_0000.mcap", {"protocol": "nominal_scan"})
-        w.write(TOPIC_NOMINAL, _cloud(*_box_cloud(rng, 3000)))
+        w.write(TOPIC_NOMINAL, cloud_message(*box_cloud(rng, 3000)))
         w.write_metadata(
             "normalization", {"scale": repr(scale), "offset": ",".join(repr(float(v)) for v in offset)}
         )
@@ -59,7 +41,7 @@ def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: b
     for e in range(episodes):
         w = EpisodeWriter(d / f"episode_{e:04d}.mcap", {"protocol": "spatula_table"})
         for s in range(steps):
-            p, n = _box_cloud(rng, 400, lift=0.5 * s)
+            p, n = box_cloud(rng, 400, lift=0.5 * s)
             rec = m.StepRecord(
                 m.Header.now("wrist"),
                 "spatula_1",
@@ -70,7 +52,7 @@ def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: b
                 np.full(6, 0.009),
                 m.Wrench.from_array([0, 0, s + 1.0, 0, 0, 0]),
                 50,
-                cloud=_cloud(p, n),
+                cloud=cloud_message(p, n),
                 norm_scale=scale,
                 norm_offset=offset,
                 in_contact=True,

@@ -15,7 +15,7 @@ from rig import messages as m
 from rig.cli import app
 from rig.errors import RecordingError
 from rig.recorder import TOPIC_NOMINAL, TOPIC_STEPS, EpisodeWriter, write_session_yaml
-from tests.support import minimal_raw_config
+from tests.support import box_cloud, cloud_message, minimal_raw_config
 from virdo.dataset import DatasetOptions, build_training_data, trajectory_fingerprint, write_split
 from virdo.evaluate import (
     PAPER,
@@ -36,30 +36,12 @@ FAST = EvalConfig(
 )
 
 
-def _box(rng: np.random.Generator, n: int, bend: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Points and outward normals on a 4 x 2 x 20 cm box in the wrist frame (z along the tool), bent."""
-    half = np.array([0.02, 0.01, 0.10])
-    p = rng.uniform(-half, half, size=(n, 3))
-    axis = rng.integers(0, 3, n)
-    sign = rng.choice([-1.0, 1.0], n)
-    p[np.arange(n), axis] = sign * half[axis]
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), axis] = sign
-    p[:, 2] += 0.12
-    p[:, 1] += bend * (p[:, 2] - 0.02) ** 2
-    return p, nrm
-
-
-def _cloud(p: np.ndarray, n: np.ndarray) -> m.PointCloud2:
-    return m.PointCloud2.from_arrays(m.Header.now("wrist"), p.astype(np.float32), normal=n.astype(np.float32))
-
-
 def _nominal_session(root: Path, cfg: dict, obj: str, rng: np.random.Generator) -> None:
     d = root / f"20260101-000000_nominal_scan_{obj}"
     d.mkdir(parents=True)
     write_session_yaml(d, rig_config=cfg, protocol="nominal_scan", parameters={}, seed=0, object_id=obj)
     w = EpisodeWriter(d / "episode_0000.mcap", {"protocol": "nominal_scan"})
-    w.write(TOPIC_NOMINAL, _cloud(*_box(rng, 3000)))
+    w.write(TOPIC_NOMINAL, cloud_message(*box_cloud(rng, 3000)))
     w.write_metadata(
         "normalization", {"scale": repr(SCALE), "offset": ",".join(repr(float(v)) for v in OFFSET)}
     )
@@ -78,12 +60,12 @@ def _contact_session(
             bend = 0.3 * s + 0.1 * e
             seq = 100 * e + s
             if truth:
-                surface, sn = _box(rng, 3000, bend)
+                surface, sn = box_cloud(rng, 3000, bend)
                 w.write(
                     TOPIC_TRUTH,
-                    m.SimTruth(m.Header.now("wrist"), obj, _cloud(surface, sn), scan_sequence=seq),
+                    m.SimTruth(m.Header.now("wrist"), obj, cloud_message(surface, sn), scan_sequence=seq),
                 )
-            p, n = _box(rng, 400, bend)
+            p, n = box_cloud(rng, 400, bend)
             keep = n[:, 1] >= 0  # the scanner sees one side
             rec = m.StepRecord(
                 m.Header.now("wrist"),
@@ -95,7 +77,7 @@ def _contact_session(
                 np.array([0.002 * s, 0.0, -0.001, 0.0, 0.01, 0.0]),
                 m.Wrench.from_array([0, 0, s + 1.0 + 0.1 * e, 0, 0.01 * s, 0]),
                 50,
-                cloud=_cloud(p[keep], n[keep]),
+                cloud=cloud_message(p[keep], n[keep]),
                 cloud_sequence=seq,
                 norm_scale=SCALE,
                 norm_offset=OFFSET,
@@ -318,8 +300,8 @@ def test_damaged_truth_and_missing_nominal_are_reported(tmp_path: Path) -> None:
     )
     _nominal_session(tmp_path / "s", cfg, "spatula_5", rng)
     w = EpisodeWriter(d / "episode_0000.mcap", {"protocol": "spatula_table"})
-    p, n = _box(rng, 100)
-    w.write(TOPIC_TRUTH, m.SimTruth(m.Header.now("wrist"), "spatula_5", _cloud(p, n), scan_sequence=7))
+    p, n = box_cloud(rng, 100)
+    w.write(TOPIC_TRUTH, m.SimTruth(m.Header.now("wrist"), "spatula_5", cloud_message(p, n), scan_sequence=7))
     rec = m.StepRecord(
         m.Header.now("wrist"),
         "spatula_5",
@@ -330,7 +312,7 @@ def test_damaged_truth_and_missing_nominal_are_reported(tmp_path: Path) -> None:
         np.zeros(6),
         m.Wrench.from_array([0, 0, 1.0, 0, 0, 0]),
         50,
-        cloud=_cloud(p, n),
+        cloud=cloud_message(p, n),
         cloud_sequence=8,
         norm_scale=SCALE,
         norm_offset=OFFSET,
@@ -361,6 +343,8 @@ def test_cli_eval_and_its_errors(trained: tuple[Path, Path], tmp_path: Path) -> 
             "24",
             "--max-trajectories",
             "1",
+            "--object-code-steps",
+            "10",
             "--no-progress",
         ],
     )
