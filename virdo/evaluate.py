@@ -1192,6 +1192,7 @@ def _figures(
                 ax.set_ylim(lo[1], hi[1])
                 ax.set_zlim(lo[2], hi[2])
                 ax.set_box_aspect(tuple(hi - lo))
+                ax.view_init(elev=15, azim=-70)  # towards the blade's face (wrist y)
                 ax.tick_params(labelsize=5)
         fig.suptitle(
             f"{traj.object_id} {traj.episode.parent.name}/{traj.episode.name} ({traj.split}): reconstruction "
