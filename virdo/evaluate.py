@@ -1086,7 +1086,8 @@ def format_report(report: dict[str, Any]) -> str:
             else "not trained (`rig train DIR --with-ablation`)"
         ),
         f"- recordings: `{report['recordings']}`; ground truth: {', '.join(report['ground_truth'])} "
-        "(sim: the simulator's full deformed surface and contact line; observed: the unoccluded cloud)",
+        "(sim: the simulator's full deformed surface; observed: the unoccluded cloud; the contact line of "
+        "either by the paper's z <= eps mask)",
         f"- filter: n = {cfg['particles']} particles, e = {cfg['epochs']} Refine epochs on "
         f"{cfg['refine_points']} points, gamma = {cfg['gamma']}, beta = {cfg['explore']}; occlusion "
         f"{cfg['occlusion']:.0%} of the tool's height on test trajectories and unseen objects"
