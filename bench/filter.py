@@ -24,7 +24,7 @@ Variants are interleaved over ``--repeats`` rounds (median and min of wall time,
 thread: on a shared machine other processes inflate the wall time; the load average is printed). The
 breakdown columns: ``hyper`` (F and Psi_d, plus Psi_o in the baseline), ``sdf`` (SDF queries with the input
 gradient), ``backward`` (to the particles), ``other`` (the rest of the wall time: loss terms incl. nearest
-neighbours, Adam, glue).
+neighbours, Adam, glue), ``faults`` (minor page faults of the process, median per step).
 
 **Chamfer** (``--chamfer``): trains the ``tiny`` preset on synthetic paddles (about a minute, ``--stage2``
 epochs of stage 2), runs the
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import tempfile
 import time
@@ -68,13 +69,14 @@ def _sync(device: torch.device) -> None:
 
 
 class _Clock:
-    """Wall and process CPU time of a block (CUDA synchronized)."""
+    """Wall and process CPU time and minor page faults of a block (CUDA synchronized)."""
 
     def __init__(self, device: torch.device) -> None:
         self.device = device
 
     def __enter__(self) -> _Clock:
         _sync(self.device)
+        self.f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         self.t0, self.c0 = time.perf_counter(), time.process_time()
         return self
 
@@ -82,6 +84,7 @@ class _Clock:
         _sync(self.device)
         self.wall = time.perf_counter() - self.t0
         self.cpu = time.process_time() - self.c0
+        self.faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - self.f0
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -231,6 +234,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
         run(v)
     walls: dict[str, list[float]] = {k: [] for k in variants}
     cpus: dict[str, list[float]] = {k: [] for k in variants}
+    faults: dict[str, list[int]] = {k: [] for k in variants}
     parts: dict[str, dict[str, list[float]]] = {k: {} for k in variants}
     load0 = os.getloadavg()
     for _ in range(args.repeats):
@@ -239,6 +243,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
                 pr = run(v)
             walls[name].append(clk.wall)
             cpus[name].append(clk.cpu)
+            faults[name].append(clk.faults)
             for k, val in pr.items():
                 parts[name].setdefault(k, []).append(val)
     load1 = os.getloadavg()
@@ -251,7 +256,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     )
     print(
         f"  {'variant':42s} {'wall s':>15s} {'cpu s/thread':>12s}  "
-        f"{'hyper':>7s} {'sdf':>7s} {'backward':>8s} {'other':>7s}"
+        f"{'hyper':>7s} {'sdf':>7s} {'backward':>8s} {'other':>7s} {'faults':>7s}"
     )
     base = statistics.median(walls[next(iter(variants))])
     for name in variants:
@@ -262,6 +267,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
             for k in ("hyper", "sdf", "backward", "other")
             if k in parts[name]
         )
+        br += f" {int(statistics.median(faults[name])):7d}"
         speed = f"  x{base / w_med:.1f}" if args.baseline and name != next(iter(variants)) else ""
         print(f"  {name:42s} {w_med:7.3f} ({w_min:5.3f}) {cpu:12.3f} {br}{speed}")
     print("  goal: <= 0.7 s per step on this 2-core CPU (the paper: 0.7 s on an A6000)")

@@ -62,6 +62,9 @@ is organised around what actually changes (:class:`RefineEngine`):
   threads meet once per epoch instead of at every product, and one thread's Python overlaps the other's
   products. The hyper-networks and Adam keep all intra-op threads. Same numbers as one thread (up to
   rounding: the chunks differ).
+- On Linux/glibc the engine lets the allocator keep freed blocks (``mallopt``, once per process,
+  :func:`_keep_freed_memory`): otherwise every chunk's few-MB activations are returned to the OS when freed
+  and page-faulted in again (~45k faults per filter step with one thread, ~160k with two; then ~10).
 - Nearest nominal points for the correspondence term come from a k-d tree built once, queried once per
   epoch for the cloud points' 16 nearest candidates (every particle moves the same points by its own
   small correction; a distance bound says when the best candidate is provably the nearest, the rest are
@@ -76,8 +79,10 @@ L_nominal (Eq. 1 and its regularizers) with the object module frozen, from ``alp
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import math
+import platform
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -558,12 +563,18 @@ class _NearestNominal:
         dev = nominal.device
         self.idx = torch.from_numpy(i.astype(np.int64)).to(dev)  # (N, k)
         self.points = nominal[self.idx]  # (N, k, 3)
+        self.coords = [self.points[..., j].contiguous() for j in range(3)]  # (N, k) each
         radius = torch.from_numpy(d[:, -1].copy()).to(dev)
         self.radius = torch.full_like(radius, math.inf) if kk == tree.n else radius
 
     def __call__(self, moved: Tensor, shift: Tensor) -> Tensor:
         """``moved (c, N, 3)`` = ``x + dx``, ``shift (c, N)`` = ``|dx|`` -> nominal indices ``(c, N)``."""
-        d2 = (moved[:, :, None, :] - self.points[None]).pow(2).sum(dim=-1)  # (c, N, k)
+        # (c, N, k) squared distances, one coordinate at a time: (c, N, k) temporaries instead of
+        # (c, N, k, 3) ones and a reduction over their short last axis (~8x less time)
+        d2 = torch.zeros(moved.shape[0], *self.idx.shape, device=moved.device)
+        for j in range(3):
+            diff = moved[:, :, j, None] - self.coords[j][None]
+            d2.addcmul_(diff, diff)
         best, j = d2.min(dim=2)
         idx = self.idx[None].expand(moved.shape[0], -1, -1).gather(2, j[..., None])[..., 0]
         unsure = best.sqrt() + 1e-5 >= self.radius[None] - shift  # float32 rounding margin
@@ -595,6 +606,43 @@ def _chunk_pool(workers: int) -> ThreadPoolExecutor:
         torch.set_num_threads(before)  # the initializers set the process default too
         _POOL[workers] = pool
         return pool
+
+
+_MALLOC_TUNED = False
+
+#: glibc ``mallopt`` parameters and the values :func:`_keep_freed_memory` sets (bytes)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 << 20  # glibc's own upper limit for the dynamic threshold (64-bit)
+_TRIM_THRESHOLD = 256 << 20
+
+
+def _keep_freed_memory() -> None:
+    """Let glibc's allocator keep freed blocks for reuse instead of returning them to the OS (once per
+    process, Linux/glibc only; a no-op elsewhere or when ``mallopt`` is not available).
+
+    Every chunk pass allocates and frees a few MB of activations (2 MB per ``(8, 256, 500)`` bf16 tensor).
+    With glibc's defaults blocks of that size are ``mmap``-ed or trimmed back to the OS when freed, so
+    the next pass takes a page fault per 4 KB page it touches (measured: ~45k faults per filter step with
+    one thread, ~160k with the particles split over two threads, whose arenas shrink and grow too).
+    ``M_MMAP_THRESHOLD`` = 32 MB (serve those blocks from the heap) and ``M_TRIM_THRESHOLD`` = 256 MB
+    (keep up to that much free memory at a heap's top) remove them. The cost is memory the process keeps
+    after a Refine (bounded by the peak of one epoch's tensors, tens of MB at the paper's sizes).
+    """
+    global _MALLOC_TUNED
+    with _POOL_LOCK:
+        if _MALLOC_TUNED:
+            return
+        _MALLOC_TUNED = True
+        if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+            return
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):
+            return
+        mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+        mallopt.restype = ctypes.c_int
+        mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+        mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
 
 
 @dataclass
@@ -652,6 +700,8 @@ class RefineEngine:
         use_bf16 = want == "bfloat16" or (want == "auto" and widest >= 128 and _native_bf16(self.device))
         self.dtype = torch.bfloat16 if use_bf16 else torch.float32
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        if self.device.type == "cpu":
+            _keep_freed_memory()
         self.obj = _ObjectNet(model, self.alpha, self.dtype)
         self.tree: cKDTree | None = None
         self.nominal: Tensor | None = None

@@ -4,6 +4,9 @@ pose composition, object-code inference."""
 from __future__ import annotations
 
 import itertools
+import platform
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -223,6 +226,49 @@ def test_nearest_nominal_candidates_are_exact() -> None:
         assert torch.allclose(got, ref, atol=1e-6, rtol=0), scale
     few = _NearestNominal(cKDTree(nominal[:5]), torch.from_numpy(nominal[:5]), torch.from_numpy(x), k=8)
     assert torch.isinf(few.radius).all()  # every point is a candidate: always exact
+
+
+_FAULTS_SCRIPT = """
+import random, resource, sys
+import torch
+if sys.argv[1] == "tuned":
+    from virdo.filter import _keep_freed_memory
+    _keep_freed_memory()
+    _keep_freed_memory()  # once per process: the second call is a no-op
+def rounds():  # chunk-pass-like traffic: 0.5-12 MB buffers, a few live at a time
+    rnd = random.Random(0)
+    live = []
+    for _ in range(200):
+        live.append(torch.empty(rnd.randint(1 << 17, 3 << 20)).fill_(1.0))
+        if len(live) > 6 or rnd.random() < 0.3:
+            live.pop(rnd.randrange(len(live)))
+    live.clear()
+rounds()
+rounds()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+rounds()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.slow  # two fresh interpreters (~10 s on two shared cores)
+@pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt only"
+)
+def test_freed_activations_are_reused_with_few_page_faults() -> None:
+    """The engine's allocator setting (:func:`_keep_freed_memory`) keeps freed few-MB buffers for reuse:
+    the same allocation traffic page-faults several times less than with glibc's defaults (each in a fresh
+    process: the setting is process-wide)."""
+    root = Path(__file__).resolve().parents[2]
+
+    def faults(mode: str) -> int:
+        out = subprocess.run(
+            [sys.executable, "-c", _FAULTS_SCRIPT, mode], capture_output=True, text=True, check=True, cwd=root
+        )
+        return int(out.stdout.split()[-1])
+
+    default, tuned = faults("default"), faults("tuned")
+    assert tuned * 3 < default, (default, tuned)
 
 
 def test_chunks_cover_the_particles_evenly() -> None:
