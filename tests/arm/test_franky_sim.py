@@ -174,8 +174,11 @@ def test_abort_stops_smoothly_where_the_arm_is(fr3) -> None:
 
 def test_speed_limit_holds_on_a_diagonal(fr3) -> None:
     """franky limits each Cartesian axis; the backend's factor keeps the Euclidean speed under max_speed
-    (it aims at 95 % of it). Measured on the simulated arm's pose over 0.2 s windows of the robot's own
-    clock (``RobotState.time``), so the host's scheduling on a loaded 2-core machine stays out of it."""
+    (it aims at 95 % of it). Measured on the simulated arm's pose over 0.4 s windows of the robot's own
+    clock (``RobotState.time``), so the host's scheduling on a loaded 2-core machine stays out of it: a
+    starved franky-sim tick is followed by a short catch-up burst (0.2 s windows once read 0.053 m/s in a
+    full CI run, with 8 % fewer state samples than usual), while the cruise of this 1.1 s motion fills any
+    0.4 s window and still shows a sustained excess."""
     T0 = fr3.read_state().T_base_wrist
     # franky-sim keeps finite-difference history across client sessions: the first motion after a
     # reconnect starts from a stale commanded velocity (seen up to 10x the request). One short motion
@@ -203,9 +206,9 @@ def test_speed_limit_holds_on_a_diagonal(fr3) -> None:
     assert result.outcome == "reached", result.message
     t = np.array([s[0] for s in samples])
     p = np.array([s[1] for s in samples])
-    ends = np.searchsorted(t, t + 0.2)
+    ends = np.searchsorted(t, t + 0.4)
     peak = max(np.linalg.norm(p[j] - p[i]) / (t[j] - t[i]) for i, j in enumerate(ends) if j < len(t))
-    print(f"diagonal at 0.05 m/s: peak speed {peak:.4f} m/s over 0.2 s ({len(samples)} samples)")
+    print(f"diagonal at 0.05 m/s: peak speed {peak:.4f} m/s over 0.4 s ({len(samples)} samples)")
     assert 0.8 * 0.05 < peak <= 0.05 * 1.02
     assert fr3.move_to(T0, 0.1, 0.5, threading.Event(), 20.0).outcome == "reached"
 
