@@ -122,6 +122,12 @@ def sort_sessions(
     return nominal, {k: sorted(v) for k, v in contact.items()}, splits
 
 
+def record_pose(rec) -> np.ndarray:
+    """A ``StepRecord``'s wrist pose p_t, ``(7,)``: position (m, base frame), quaternion ``(x, y, z, w)``."""
+    q = rec.wrist_pose.orientation
+    return np.array([*rec.wrist_pose.position.to_array(), q.x, q.y, q.z, q.w])
+
+
 def step_from_record(
     rec, object_index: int, trajectory: int, step: int, rng: np.random.Generator, max_points: int
 ) -> StepData:
@@ -132,8 +138,7 @@ def step_from_record(
     pts = rec.cloud.valid_xyz().astype(np.float64)
     nrm = np.stack([rec.cloud.field_array(f"normal_{a}") for a in "xyz"], axis=-1).reshape(-1, 3)
     pts, nrm = _subsample(pts, nrm, max_points, rng)
-    q = rec.wrist_pose.orientation
-    pose = np.array([*rec.wrist_pose.position.to_array(), q.x, q.y, q.z, q.w])
+    pose = record_pose(rec)
     action = np.asarray(rec.action_executed, dtype=float)
     if action.shape[0] == 3:
         pose = pose[:3]

@@ -61,12 +61,13 @@ from torch import Tensor
 
 from rig.errors import RecordingError, RigError
 from rig.processing import TOOL_UP_WRIST, Normalization, bottom_band_mask
-from virdo.data import StepData
+from virdo.data import StepData, TrajectoryData
 from virdo.dataset import (
     build_training_data,
     find_sessions,
     load_nominal,
     read_split,
+    record_pose,
     sort_sessions,
     step_from_record,
     trajectory_fingerprint,
@@ -92,6 +93,7 @@ from virdo.metrics import (
     summarize,
 )
 from virdo.model import Virdo
+from virdo.train import load_run
 
 __all__ = [
     "ABLATION_DIR",
@@ -313,10 +315,8 @@ def _truth_of(
     else:
         surface = norm.apply(rec.cloud.valid_xyz())
         source = "observed"
-    q = rec.wrist_pose.orientation
-    pose = np.array([*rec.wrist_pose.position.to_array(), q.x, q.y, q.z, q.w])
     cluster = contact_cluster_from_points(
-        normalized_to_base(surface, pose, norm), cfg.contact_eps, cfg.table_height
+        normalized_to_base(surface, record_pose(rec), norm), cfg.contact_eps, cfg.table_height
     )
     line = None if cluster.empty else contact_line(cluster.points)
     return GroundTruth(surface, line, source)
@@ -407,7 +407,7 @@ def load_trajectories(
             if unseen:
                 split = "unseen"
             else:
-                split = "train" if trajectory_fingerprint(_Traj(steps)) in trained else "test"
+                split = "train" if trajectory_fingerprint(TrajectoryData(steps)) in trained else "test"
             if cfg.max_trajectories is not None and per_split.get(split, 0) >= cfg.max_trajectories:
                 continue
             per_split[split] = per_split.get(split, 0) + 1
@@ -424,11 +424,6 @@ def load_trajectories(
     if not out:
         raise RecordingError(f"{recordings}: the contact episodes hold no steps")
     return objects, out
-
-
-@dataclass
-class _Traj:
-    steps: list[StepData]
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -526,14 +521,15 @@ class _Scored:
 
 
 class _Scorer:
-    """Chamfer and contact line of one SDF against one step's truth, with a cache for shared SDFs (rigid)."""
+    """Chamfer and contact line of one SDF against one step's truth. ``key`` names an SDF that several scores
+    share (an object's nominal shape: its nominal Chamfer and every rigid-baseline step), meshed once."""
 
     def __init__(self, cfg: EvalConfig, device: torch.device) -> None:
         self.cfg = cfg
         self.device = device
-        self._mesh_cache: dict[int, np.ndarray | str] = {}
+        self._mesh_cache: dict[str, np.ndarray | str] = {}
 
-    def surface(self, sdf: Any, key: int | None) -> np.ndarray | str:
+    def surface(self, sdf: Any, key: str | None) -> np.ndarray | str:
         if key is not None and key in self._mesh_cache:
             return self._mesh_cache[key]
         try:
@@ -551,7 +547,7 @@ class _Scorer:
         return pts
 
     def score(
-        self, sdf: Any, truth: GroundTruth, pose: np.ndarray, norm: Normalization, key: int | None = None
+        self, sdf: Any, truth: GroundTruth, pose: np.ndarray, norm: Normalization, key: str | None = None
     ) -> _Scored:
         cfg = self.cfg
         pts = self.surface(sdf, key)
@@ -608,12 +604,6 @@ def _visible(traj: EvalTrajectory, obj: EvalObject, cfg: EvalConfig) -> list[tup
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _load_model(path: Path, device: torch.device) -> tuple[Virdo, dict[str, Any]]:
-    from virdo.train import load_run
-
-    return load_run(path, device)
-
-
 def _group(obj: EvalObject, traj: EvalTrajectory) -> str:
     return f"unseen:{obj.object_id}" if traj.split == "unseen" else traj.split
 
@@ -638,7 +628,7 @@ def evaluate(
     run_dir, recordings, out_dir = Path(run_dir), Path(recordings), Path(out_dir)
     dev = torch.device(device)
     t_start = time.perf_counter()
-    model, ckpt = _load_model(run_dir, dev)
+    model, ckpt = load_run(run_dir, dev)
     if model.cfg.contact_dim == 0:
         raise EvalError(
             f"{run_dir} is a w/o-c_t model (contact_dim 0); pass the full run as RUN_DIR and this one with "
@@ -648,7 +638,7 @@ def evaluate(
     abl_path = Path(ablation) if ablation is not None else run_dir / ABLATION_DIR
     models: dict[str, Virdo] = {"virdo": model}
     if ablation is not None or (abl_path / "checkpoint.pt").is_file():
-        abl, abl_ckpt = _load_model(abl_path, dev)
+        abl, abl_ckpt = load_run(abl_path, dev)
         if abl.cfg.contact_dim != 0:
             raise EvalError(
                 f"--ablation {abl_path}: that run has a contact latent (contact_dim {abl.cfg.contact_dim}); "
@@ -682,7 +672,7 @@ def evaluate(
     nominal_cd: dict[str, float | None] = {}
     for obj in objects.values():
         sdf = NominalSDF(model, alphas["virdo", obj.object_id])
-        pts = scorer.surface(sdf, None)
+        pts = scorer.surface(sdf, obj.object_id)
         nominal_cd[obj.object_id] = (
             None
             if isinstance(pts, str)
@@ -726,7 +716,7 @@ def evaluate(
             for t, step in enumerate(traj.steps):
                 for name, outs in outputs.items():
                     o = outs[t]
-                    rigid_key = id(o.estimate) if name == "rigid" else None
+                    rigid_key = obj.object_id if name == "rigid" else None
                     sc = scorer.score(o.estimate, traj.truth[t], step.pose, traj.normalization, rigid_key)
                     rows.append(_row(traj, group, t, name, "estimation", sc, None, None))
                     if keep and name == "virdo":

@@ -152,14 +152,8 @@ def test_evaluate_writes_the_paper_layout_report(trained: tuple[Path, Path], tmp
     # every trajectory has 3 steps: 3 estimations and 2 predictions per method
     for method in report["methods"]:
         for group in report["groups"]:
-            n_traj = (
-                sum(
-                    objects[o]["trajectories"]["unseen" if group.startswith("unseen") else group]
-                    for o in objects
-                )
-                if not group.startswith("unseen")
-                else 1
-            )
+            unseen = group.startswith("unseen")
+            n_traj = 1 if unseen else sum(objects[o]["trajectories"][group] for o in objects)
             est = report["chamfer_x1e3"][method][group]["estimation"]
             pred = report["chamfer_x1e3"][method][group]["prediction"]
             assert est["count"] + est["failed"] == 3 * n_traj
