@@ -348,3 +348,17 @@ def test_cli_eval_and_its_errors(trained: tuple[Path, Path], tmp_path: Path) -> 
     res = runner.invoke(app, ["eval", str(tmp_path / "nope"), str(root)])
     assert res.exit_code != 0
     assert "no checkpoint" in str(res.exception) or "no checkpoint" in res.output
+
+
+def test_a_damaged_dataset_json_is_a_clear_error(trained: tuple[Path, Path], tmp_path: Path) -> None:
+    root, run = trained
+    bad = tmp_path / "run"
+    bad.mkdir()
+    (bad / "checkpoint.pt").write_bytes((run / "checkpoint.pt").read_bytes())
+    (bad / "dataset.json").write_text('{"train": ')
+    with pytest.raises(RecordingError, match=r"dataset.json: not valid JSON .*delete it"):
+        evaluate(bad, root, tmp_path / "out", FAST, progress=False, say=lambda _m: None)
+    (bad / "dataset.json").write_text('["not", "a", "split"]')
+    with pytest.raises(RecordingError, match="not a rig dataset split"):
+        evaluate(bad, root, tmp_path / "out", FAST, progress=False, say=lambda _m: None)
+    assert not (tmp_path / "out" / "report.json").exists()
