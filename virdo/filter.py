@@ -55,7 +55,9 @@ is organised around what actually changes (:class:`RefineEngine`):
   float32. On CPU, ReLU and its mask run on the bf16 bit patterns as int16 (4x faster than bf16
   elementwise kernels), and the masks of backpropagated products are applied in place. The first layers
   take their bias inside the product (a constant-1 input row), and Psi_d's wide last layers have a
-  backward of one product (:class:`_FrozenLinear`). ``dtype="float32"`` gives the exact path.
+  backward of one product (:class:`_FrozenLinear`). Constant bf16 weights (O's hidden layers, Psi_d's wide
+  last layer and its transpose) are reordered once into oneDNN's blocked layout instead of at every
+  product (:class:`_PackedLinear`; ReLU fused). ``dtype="float32"`` gives the exact path.
 - On CPU the SDF pass runs a cache-sized chunk of particles at a time (forward, loss and backward
   together; ``RefineConfig.chunk``). With ``torch.get_num_threads() > 1`` the chunks are split over that
   many threads, each running its products on one intra-op thread (``RefineEngine.split_particles``): the
@@ -316,6 +318,32 @@ def _mask_(grad: Tensor, h: Tensor) -> Tensor:
     return torch.ops.aten.threshold_backward.grad_input(grad, h, 0, grad_input=grad)
 
 
+class _PackedLinear:
+    """``x @ W^T + b`` (then ReLU if asked) for a constant ``W (out, in)`` used many times.
+
+    bfloat16 on CPU: oneDNN's linear with ``W`` reordered once into its blocked layout
+    (``mkldnn._reorder_linear_weight`` / ``_linear_pointwise``, what PyTorch's own compiler uses for frozen
+    weights; ReLU fused into the product). A plain ``linear`` reorders ``W`` on every call: for Psi_d's
+    (65536, 256) layer that is most of its time (~2.5x). Anywhere else, or where the build lacks those
+    operators, a plain ``linear``."""
+
+    def __init__(self, w: Tensor, b: Tensor | None, rows: int) -> None:
+        self.w, self.b = w.contiguous(), b
+        self.packed: Tensor | None = None
+        if w.dtype == torch.bfloat16 and w.device.type == "cpu" and torch.backends.mkldnn.is_available():
+            try:
+                self.packed = torch.ops.mkldnn._reorder_linear_weight(self.w, rows)
+            except (AttributeError, RuntimeError):
+                self.packed = None
+
+    def __call__(self, x: Tensor, relu: bool = False) -> Tensor:
+        if self.packed is not None:
+            attr = "relu" if relu else "none"
+            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.b, attr, [], "")
+        y = torch.nn.functional.linear(x, self.w, self.b)
+        return _relu_(y) if relu else y
+
+
 def _hi_lo(t: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
     """``t = hi + lo``, both in ``dtype`` (``lo = None`` in float32): float32 accuracy from two bf16 parts."""
     if dtype == torch.float32:
@@ -378,9 +406,8 @@ class _ObjectNet:
         w0 = ws[0]  # (H0, 3)
         _, first = _first_layer_operands(torch.zeros(1, 3), w0, bs[0], dtype, 1, 1)  # (H0, 4 | 11)
         self.first_t = first.t().contiguous()  # (4 | 11, H0) for [x, 1] @ [W, b]^T
-        self.hidden_t = [ws[i].t().contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (in, out)
         self.hidden = [ws[i].contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (out, in)
-        self.hidden_b = [bs[i].to(dtype) for i in range(1, n_layers - 1)]
+        self.hidden_fw = [_PackedLinear(w, bs[i + 1].to(dtype), 4096) for i, w in enumerate(self.hidden)]
         lh, ll = _hi_lo(ws[-1], dtype)  # (1, H)
         self.last_t = (lh if ll is None else torch.cat([lh, ll])).t().contiguous()  # (H, 1 | 2)
         self.last_b = bs[-1]
@@ -399,8 +426,8 @@ class _ObjectNet:
         """``xp (P, 3)`` float32 -> ``O(xp) (P,)`` and ``grad_x O (P, 3)``, float32 (exact for ReLU)."""
         h = _relu_(torch.mm(self._inputs(xp), self.first_t))
         hs = [h]
-        for wt, b in zip(self.hidden_t, self.hidden_b, strict=True):
-            h = _relu_(torch.addmm(b, h, wt))
+        for layer in self.hidden_fw:
+            h = layer(h, relu=True)
             hs.append(h)
         out = torch.mm(h, self.last_t).float()
         s = (out[:, 0] + out[:, 1] if out.shape[1] == 2 else out[:, 0]) + self.last_b
@@ -412,12 +439,32 @@ class _ObjectNet:
         return s, (g if g.shape[1] == 3 else g[:, :3] + g[:, 3:])
 
 
-class _DeformedSdfFunction(torch.autograd.Function):
-    """``(s, dx, g)`` of ``SDF(x) = O(x + D(x))`` for ``n`` particles' D weights, differentiated by hand.
+@dataclass
+class _SdfTape:
+    """What :func:`_sdf_forward` keeps for :func:`_sdf_backward` (compute dtype unless noted): ``xt`` the
+    first layer's operand ``(1, 4 | 11, N)``, ``vt = grad O(x')`` ``(n, 3, N)`` float32, D's weights
+    ``ws[i] (n, out, in)`` and contiguous transposes ``wts[i] = W_i^T`` (``i >= 1``), the activations
+    ``hs[i] = h_i`` and ``us[i] = u~_i`` of ``J_D^T v`` (feature-major)."""
+
+    dtype: torch.dtype
+    need_grad_x: bool
+    xt: Tensor
+    vt: Tensor
+    ws: list[Tensor]
+    wts: list[Tensor]
+    hs: list[Tensor]
+    us: list[Tensor]
+
+
+def _sdf_forward(
+    x: Tensor, obj: _ObjectNet, need_grad_x: bool, wb: Sequence[Tensor]
+) -> tuple[Tensor, Tensor, Tensor, _SdfTape]:
+    """``(s, dx, g)`` of ``SDF(x) = O(x + D(x))`` for ``n`` particles' D weights, and the tape for their
+    backward (:func:`_sdf_backward`, differentiated by hand).
 
     Inputs: ``x (N, 3)`` (shared by all particles) and D's weights/biases ``(n, out, in)`` / ``(n, out)``,
     layer by layer. Outputs: ``s (n, N)``, ``dx (n, N, 3)``, ``g (n, N, 3)`` (``grad_x SDF``; zeros when
-    ``need_grad_x`` is false), float32. The backward returns gradients for D's weights only (x and O are
+    ``need_grad_x`` is false), float32. The backward gives gradients for D's weights only (x and O are
     constants). D runs feature-major (activations ``(n, width, N)``: every product is a plain or
     right-transposed ``bmm``). With ``h_i = relu(a_i)``, ``dx = a_{L-1}``, ``x' = x + dx``,
     ``v = grad O(x')``:
@@ -428,116 +475,155 @@ class _DeformedSdfFunction(torch.autograd.Function):
     - (A) ``delta = dL/ddx + dL/ds * v`` is backpropagated through D as usual;
     - (B) ``dL/dg`` is backpropagated through the linear chain ``J_D^T v`` (weights only).
     """
+    dt = obj.dtype
+    n_layers = len(wb) // 2
+    last = n_layers - 1
+    raw = list(wb[0::2])  # (n, out, in), as generated
+    ws = [w.to(dt) for w in raw]
+    bs = list(wb[1::2])
+    n, npts = ws[0].shape[0], x.shape[0]
+    xt, w0 = _first_layer_operands(x.t()[None], raw[0], bs[0], dt, 1, 2)  # (1, 4|11, N), (n, H0, 4|11)
+    hs: list[Tensor] = []  # D's hidden activations h_0 .. h_{L-2}, (n, width, N)
+    h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
+    hs.append(h)
+    for i in range(1, last):
+        h = _relu_(torch.baddbmm(bs[i].to(dt)[:, :, None], ws[i], h))
+        hs.append(h)
+    dxt = _output_layer(h, raw[last], bs[last], dt)  # (n, 3, N) float32
+    dx = dxt.transpose(1, 2)
+    s, v = obj.forward_and_gradient((x[None] + dx).reshape(n * npts, 3))
+    s = s.reshape(n, npts)
+    vt = v.reshape(n, npts, 3).transpose(1, 2)  # (n, 3, N)
+    us: list[Tensor] = []  # u~_{L-1} .. u~_0 of J_D^T v, feature-major
+    # W_i^T as contiguous copies, made once for the J_D^T v chain here and (A) in the backward (K = 3
+    # products are ~2x slower on a transposed view); wts[0] unused
+    wts = [torch.empty(0)] + [w.transpose(1, 2).contiguous() for w in ws[1:]]
+    if need_grad_x:
+        u = vt.to(dt)
+        us.append(u)  # u~_{L-1} = v (the output layer is linear: no mask)
+        y = torch.bmm(wts[last], u)
+        for i in range(last - 1, 0, -1):
+            u = _mask_(y, hs[i])
+            us.append(u)
+            y = torch.bmm(wts[i], u)
+        u = _mask_(y, hs[0])
+        us.append(u)
+        w0h, w0l = _hi_lo(raw[0].transpose(1, 2), dt)  # (n, 3, H0)
+        if w0l is None:
+            gdt = torch.bmm(w0h.contiguous(), u)
+        else:
+            both = torch.bmm(torch.cat([w0h, w0l], dim=1), u).float()  # contiguous (n, 6, H0)
+            gdt = both[:, :3] + both[:, 3:]
+        g = (vt + gdt.float()).transpose(1, 2).contiguous()
+    else:
+        g = torch.zeros(n, npts, 3, device=x.device)
+    us.reverse()  # us[i] = u~_i
+    return s, dx.contiguous(), g, _SdfTape(dt, need_grad_x, xt, vt, ws, wts, hs, us)
+
+
+def _sdf_backward(
+    tape: _SdfTape,
+    grad_s: Tensor | None,
+    grad_dx: Tensor | None,
+    grad_g: Tensor | None,
+    out: Sequence[Tensor] | None = None,
+) -> list[Tensor]:
+    """Gradients of D's weights and biases (in ``wb``'s order) from those of :func:`_sdf_forward`'s
+    outputs (``None``: zero).
+
+    ``out``: tensors of the weights' shapes to write them into, returned instead (a contiguous hidden
+    weight's of the compute dtype takes its products directly: no copy of the ``(n, 256, 256)`` gradient).
+    """
+    dt = tape.dtype
+    xt, vt, ws, wts, hs, us = tape.xt, tape.vt, tape.ws, tape.wts, tape.hs, tape.us
+    n_layers = len(ws)
+    last = n_layers - 1
+    n = ws[0].shape[0]
+    gw: list[Tensor] = [torch.empty(0)] * n_layers
+    gb: list[Tensor] = [torch.empty(0)] * n_layers
+
+    # (A): delta = dL/ddx + dL/ds * v, backpropagated through D (feature-major)
+    delta = torch.zeros_like(vt) if grad_s is None else vt * grad_s[:, None, :]
+    if grad_dx is not None:
+        delta = delta + grad_dx.transpose(1, 2)
+    d_a = delta.to(dt)  # (n, 3, N)
+    for i in range(last, -1, -1):
+        if i == 0:  # [x, 1] operand: W_0's and b_0's gradients from one product
+            gw[0], gb[0] = _split_first_layer_grad(torch.bmm(d_a, xt.transpose(1, 2).expand(n, -1, -1)))
+            break
+        dst = None if out is None or i == last else out[2 * i]
+        if dst is not None and dst.dtype == dt and dst.is_contiguous():
+            gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2), out=dst)
+        else:
+            gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2))
+        gb[i] = d_a.sum(dim=2)
+        d_a = _mask_(torch.bmm(wts[i], d_a), hs[i - 1])
+    # (B): dL/dg through y_i = W_i^T u~_i (u~_i = m_i u_i for i < L-1), g = v + y_0
+    if tape.need_grad_x and grad_g is not None:
+        d_y = grad_g.transpose(1, 2).to(dt)  # (n, 3, N)
+        for i in range(n_layers):
+            gw[i] = gw[i].contiguous() if i == 0 else gw[i]  # W_0's: a sum of slices, fresh
+            gw[i].baddbmm_(us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
+            if i == last:
+                break
+            d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
+    grads = [t for i in range(n_layers) for t in (gw[i], gb[i])]
+    if out is None:
+        return grads
+    for dst, got in zip(out, grads, strict=True):
+        if dst.data_ptr() != got.data_ptr():
+            dst.copy_(got)
+    return list(out)
+
+
+class _DeformedSdfFunction(torch.autograd.Function):
+    """:func:`_sdf_forward` / :func:`_sdf_backward` for autograd: inputs ``x``, the object net,
+    ``need_grad_x`` and D's weights/biases; outputs ``s, dx, g``."""
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, obj: _ObjectNet, need_grad_x: bool, *wb: Tensor) -> Any:
-        dt = obj.dtype
-        n_layers = len(wb) // 2
-        last = n_layers - 1
-        raw = list(wb[0::2])  # (n, out, in), as generated
-        ws = [w.to(dt) for w in raw]
-        bs = list(wb[1::2])
-        n, npts = ws[0].shape[0], x.shape[0]
-        xt, w0 = _first_layer_operands(x.t()[None], raw[0], bs[0], dt, 1, 2)  # (1, 4|11, N), (n, H0, 4|11)
-        hs: list[Tensor] = []  # D's hidden activations h_0 .. h_{L-2}, (n, width, N)
-        h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
-        hs.append(h)
-        for i in range(1, last):
-            h = _relu_(torch.baddbmm(bs[i].to(dt)[:, :, None], ws[i], h))
-            hs.append(h)
-        dxt = _output_layer(h, raw[last], bs[last], dt)  # (n, 3, N) float32
-        dx = dxt.transpose(1, 2)
-        s, v = obj.forward_and_gradient((x[None] + dx).reshape(n * npts, 3))
-        s = s.reshape(n, npts)
-        vt = v.reshape(n, npts, 3).transpose(1, 2)  # (n, 3, N)
-        us: list[Tensor] = []  # u~_{L-1} .. u~_0 of J_D^T v, feature-major
-        # W_{L-1}^T as its own contiguous (n, width, 3): K = 3 products are ~2x slower on a transposed view
-        w_last_t = ws[last].transpose(1, 2).contiguous()
-        if need_grad_x:
-            u = vt.to(dt)
-            us.append(u)  # u~_{L-1} = v (the output layer is linear: no mask)
-            y = torch.bmm(w_last_t, u)
-            for i in range(last - 1, 0, -1):
-                u = _mask_(y, hs[i])
-                us.append(u)
-                y = torch.bmm(ws[i].transpose(1, 2), u)
-            u = _mask_(y, hs[0])
-            us.append(u)
-            w0h, w0l = _hi_lo(raw[0].transpose(1, 2), dt)  # (n, 3, H0)
-            if w0l is None:
-                gdt = torch.bmm(w0h.contiguous(), u)
-            else:
-                both = torch.bmm(torch.cat([w0h, w0l], dim=1), u).float()  # contiguous (n, 6, H0)
-                gdt = both[:, :3] + both[:, 3:]
-            g = (vt + gdt.float()).transpose(1, 2).contiguous()
-        else:
-            g = torch.zeros(n, npts, 3, device=x.device)
+        s, dx, g, tape = _sdf_forward(x, obj, need_grad_x, wb)
+        if not need_grad_x:
             ctx.mark_non_differentiable(g)
-        us.reverse()  # us[i] = u~_i
-        ctx.need_grad_x = need_grad_x
-        ctx.dtype = dt
-        ctx.n_layers = n_layers
-        ctx.save_for_backward(xt, vt, w_last_t, *ws, *hs, *us)
-        return s, dx.contiguous(), g
+        ctx.tape = tape
+        return s, dx, g
 
     @staticmethod
     def backward(ctx: Any, grad_s: Tensor | None, grad_dx: Tensor | None, grad_g: Tensor | None) -> Any:
-        dt = ctx.dtype
-        n_layers = ctx.n_layers
-        last = n_layers - 1
-        saved = ctx.saved_tensors
-        xt, vt, w_last_t = saved[0], saved[1], saved[2]
-        ws = list(saved[3 : 3 + n_layers])
-        hs = list(saved[3 + n_layers : 3 + n_layers + last])
-        us = list(saved[3 + n_layers + last :])
-        n = ws[0].shape[0]
-        gw: list[Tensor] = [torch.empty(0)] * n_layers
-        gb: list[Tensor] = [torch.empty(0)] * n_layers
+        return (None, None, None, *_sdf_backward(ctx.tape, grad_s, grad_dx, grad_g))
 
-        # (A): delta = dL/ddx + dL/ds * v, backpropagated through D (feature-major)
-        delta = torch.zeros_like(vt) if grad_s is None else vt * grad_s[:, None, :]
-        if grad_dx is not None:
-            delta = delta + grad_dx.transpose(1, 2)
-        d_a = delta.to(dt)  # (n, 3, N)
-        for i in range(last, -1, -1):
-            if i == 0:  # [x, 1] operand: W_0's and b_0's gradients from one product
-                gw[0], gb[0] = _split_first_layer_grad(torch.bmm(d_a, xt.transpose(1, 2).expand(n, -1, -1)))
-                break
-            gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2))
-            gb[i] = d_a.sum(dim=2)
-            wt = w_last_t if i == last else ws[i].transpose(1, 2)
-            d_a = _mask_(torch.bmm(wt, d_a), hs[i - 1])
-        # (B): dL/dg through y_i = W_i^T u~_i (u~_i = m_i u_i for i < L-1), g = v + y_0
-        if ctx.need_grad_x and grad_g is not None:
-            d_y = grad_g.transpose(1, 2).to(dt)  # (n, 3, N)
-            for i in range(n_layers):
-                gw[i] = gw[i].contiguous() if i == 0 else gw[i]  # W_0's: a sum of slices, fresh
-                gw[i].baddbmm_(us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
-                if i == last:
-                    break
-                d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
-        out: list[Tensor | None] = [None, None, None]
-        for i in range(n_layers):
-            out += [gw[i], gb[i]]
-        return tuple(out)
+
+class _FrozenLayer:
+    """A frozen layer ``relu(h) @ W^T + b`` in its compute dtype (Psi_d's wide last layers, bf16): ``W`` and
+    ``W^T`` prepacked (:class:`_PackedLinear`) for the forward product and the backward one."""
+
+    def __init__(self, w: Tensor, b: Tensor, rows: int) -> None:
+        self.dtype = w.dtype
+        self.forward = _PackedLinear(w, b, rows)
+        self.backward = _PackedLinear(w.t().contiguous(), None, rows)
+
+
+#: a layer of Psi_d after its first: float32 ``(W, b)`` or a wide frozen one
+_HyperLayer = tuple[Tensor, Tensor] | _FrozenLayer
 
 
 class _FrozenLinear(torch.autograd.Function):
-    """``relu(h) @ W^T + b`` with ``W`` frozen in its compute dtype (Psi_d's wide last layers, bf16).
-
-    The backward is the one product ``grad @ W`` (nothing for ``W``/``b``): autograd's own linear backward
-    does the same product but adds a float32 -> bf16 cast node and copies of the (n, 65536) gradient."""
+    """:class:`_FrozenLayer` applied: the backward is the one product ``grad @ W`` (nothing for ``W``/``b``);
+    autograd's own linear backward does the same product but adds a float32 -> bf16 cast node and copies of
+    the (n, 65536) gradient."""
 
     @staticmethod
-    def forward(ctx: Any, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+    def forward(ctx: Any, h: Tensor, layer: _FrozenLayer) -> Tensor:
         a = h.relu()
-        ctx.save_for_backward(a, w)
-        return torch.nn.functional.linear(a.to(w.dtype), w, b)
+        ctx.save_for_backward(a)
+        ctx.layer = layer
+        return layer.forward(a.to(layer.dtype))
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> Any:
-        a, w = ctx.saved_tensors
-        return torch.ops.aten.threshold_backward(torch.mm(grad.to(w.dtype), w).to(a.dtype), a, 0), None, None
+        (a,) = ctx.saved_tensors
+        layer: _FrozenLayer = ctx.layer
+        return torch.ops.aten.threshold_backward(layer.backward(grad.to(layer.dtype)).to(a.dtype), a, 0), None
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -719,17 +805,20 @@ class RefineEngine:
         # Psi_d: every hyper MLP, with alpha's share of the first layer folded into its bias
         hyper = model.deform_hyper
         dz = model.cfg.force_code_dim
-        self._hyper: list[tuple[Tensor, Tensor, list[tuple[Tensor, Tensor]], tuple[int, ...]]] = []
+        self._hyper: list[tuple[Tensor, Tensor, list[_HyperLayer], tuple[int, ...]]] = []
+        rows = FilterConfig().particles
         with torch.no_grad():
             for net, shape in zip(hyper.nets, hyper.shapes, strict=True):
                 lins = [m for m in net if isinstance(m, torch.nn.Linear)]
                 w0 = lins[0].weight
                 b0 = lins[0].bias + self.alpha[0] @ w0[:, dz:].t()
-                rest = []
+                rest: list[_HyperLayer] = []
                 for j, lin in enumerate(lins[1:], start=1):
-                    big = j == len(lins) - 1 and lin.weight.shape[0] >= 4096
-                    dt = self.dtype if big else torch.float32
-                    rest.append((lin.weight.detach().to(dt), lin.bias.detach().to(dt)))
+                    w, b = lin.weight.detach(), lin.bias.detach()
+                    if j == len(lins) - 1 and w.shape[0] >= 4096:  # wide: in the compute dtype, prepacked
+                        rest.append(_FrozenLayer(w.to(self.dtype), b.to(self.dtype), rows))
+                    else:
+                        rest.append((w, b))
                 self._hyper.append((w0[:, :dz].detach().contiguous(), b0.detach(), rest, tuple(shape)))
         self.timings: dict[str, float] = dict.fromkeys(
             ("hyper", "sdf", "backward_sdf", "backward_hyper", "loss", "optimizer"), 0.0
@@ -747,11 +836,11 @@ class RefineEngine:
         out = []
         for w0, b0, rest, shape in self._hyper:
             h = torch.nn.functional.linear(z, w0, b0)
-            for w, b in rest:
-                if w.dtype == torch.float32:
-                    h = torch.nn.functional.linear(h.relu(), w, b)
+            for layer in rest:
+                if isinstance(layer, _FrozenLayer):
+                    h = _FrozenLinear.apply(h, layer)
                 else:
-                    h = _FrozenLinear.apply(h, w, b)
+                    h = torch.nn.functional.linear(h.relu(), *layer)
             out.append(h.reshape(z.shape[0], *shape))
         return out
 
@@ -859,15 +948,18 @@ class RefineEngine:
         lo, hi = bounds
         with torch.enable_grad():
             ta = self._now()
-            wc = [q[lo:hi].requires_grad_(train) for q in wb]
-            s, dx, g = self.sdf(x, wc, need_g)
+            s, dx, g, tape = _sdf_forward(x, self.obj, need_g, [q[lo:hi] for q in wb])
+            outs = [s, dx, g] if need_g else [s, dx]
+            for t_ in outs if train else []:  # autograd from the loss to the SDF outputs only
+                t_.requires_grad_(True)
             tb = self._now()
             terms = self._terms(n_on, x, s, dx, g, nrm, target, need_g, near)
             total = sum(terms[nm] * wt for nm, wt in self._weight_items() if nm in terms)
             tc = self._now()
             if train:
-                for acc, gr in zip(grads, torch.autograd.grad(total.sum(), wc), strict=True):
-                    acc[lo:hi] = gr
+                got = torch.autograd.grad(total.sum(), outs, allow_unused=True)
+                grad_g = got[2] if need_g else None
+                _sdf_backward(tape, got[0], got[1], grad_g, out=[acc[lo:hi] for acc in grads])
             td = self._now()
         return total.detach(), {k_: v.detach() for k_, v in terms.items()}, (tb - ta, tc - tb, td - tc)
 

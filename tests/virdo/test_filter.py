@@ -28,6 +28,9 @@ from virdo.filter import (
     RefineEngine,
     _native_bf16,
     _NearestNominal,
+    _PackedLinear,
+    _sdf_backward,
+    _sdf_forward,
     apply_action,
     infer_object_code,
     particle_weights,
@@ -176,6 +179,55 @@ def test_engine_sdf_and_gradients_match_autograd_double_backward(dtype: str) -> 
         pts, eng.deform_weights(model.force_code(f[None].expand(n, 6), c0, p[None].expand(n, -1))), False
     )
     assert torch.allclose(s2, s.detach(), atol=1e-6) and torch.equal(g2, torch.zeros_like(g2))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_packed_linear_is_linear(dtype: torch.dtype) -> None:
+    """The prepacked product (bf16 on CPU) gives ``linear``'s numbers, with and without the fused ReLU,
+    for any number of rows (the reorder is told a typical one)."""
+    gen = torch.Generator().manual_seed(0)
+    w, b = (torch.randn(s, generator=gen).to(dtype) for s in ((96, 40), (96,)))
+    layer, bare = _PackedLinear(w, b, 16), _PackedLinear(w, None, 16)
+    if dtype == torch.bfloat16 and _native_bf16(torch.device("cpu")):
+        assert layer.packed is not None
+    for rows in (1, 16, 300):
+        x = torch.randn(rows, 40, generator=gen).to(dtype)
+        want = torch.nn.functional.linear(x.float(), w.float(), b.float())
+        tol = 1e-5 if dtype == torch.float32 else 0.02 * want.abs().max().item()
+        assert (layer(x).float() - want).abs().max().item() <= tol
+        assert (layer(x, relu=True).float() - want.relu()).abs().max().item() <= tol
+        assert (bare(x).float() - (want - b.float())).abs().max().item() <= tol
+        assert layer(x).dtype == dtype
+
+
+def test_sdf_backward_into_buffers_matches_autograd() -> None:
+    """The chunk passes' direct backward (weight gradients written into slices of the epoch's buffers) equals
+    autograd through the SDF function, in both dtypes."""
+    torch.manual_seed(0)
+    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
+    model = Virdo(cfg).eval()
+    for q in model.parameters():
+        q.requires_grad_(False)
+    n, npts = 5, 40
+    pts = torch.rand(npts, 3) * 1.6 - 0.8
+    f, p = torch.randn(6), torch.tensor([0.4, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])
+    c = torch.randn(n, cfg.contact_dim) * 0.3
+    for dtype in ("float32", "bfloat16"):
+        eng = RefineEngine(model, model.object_code(1), None, RefineConfig(dtype=dtype))
+        z = model.force_code(f[None].expand(n, 6), c, p[None].expand(n, -1))
+        wb = [q.detach() for q in eng.deform_weights(z)]  # the wide layer's in the compute dtype
+        leaves = [q.clone().requires_grad_(True) for q in wb]
+        s, dx, g = eng.sdf(pts, leaves, True)
+        gen = torch.Generator().manual_seed(2)
+        ws, wd, wg = (torch.randn(t.shape, generator=gen) for t in (s, dx, g))
+        want = torch.autograd.grad((s * ws).sum() + (dx * wd).sum() + (g * wg).sum(), leaves)
+        s2, dx2, g2, tape = _sdf_forward(pts, eng.obj, True, wb)
+        assert torch.equal(s2, s.detach()) and torch.equal(dx2, dx.detach()) and torch.equal(g2, g.detach())
+        bufs = [torch.full((n + 3, *q.shape[1:]), float("nan"), dtype=q.dtype) for q in wb]
+        got = _sdf_backward(tape, ws, wd, wg, out=[b[2 : 2 + n] for b in bufs])
+        for gw, w_, buf in zip(got, want, bufs, strict=True):
+            assert torch.equal(gw, w_), dtype
+            assert torch.equal(buf[2 : 2 + n], w_) and torch.isnan(buf[:2].float()).all()
 
 
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
