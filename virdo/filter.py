@@ -57,7 +57,10 @@ is organised around what actually changes (:class:`RefineEngine`):
   take their bias inside the product (a constant-1 input row), and Psi_d's wide last layers have a
   backward of one product (:class:`_FrozenLinear`). Constant bf16 weights (O's hidden layers, Psi_d's wide
   last layer and its transpose) are reordered once into oneDNN's blocked layout instead of at every
-  product (:class:`_PackedLinear`; ReLU fused). ``dtype="float32"`` gives the exact path.
+  product (:class:`_PackedLinear`; ReLU fused). On CPU the products with 3 terms per output (D's first
+  layer, ``W_{L-1}^T v``, two in the backward) and their ReLU or mask, and the hidden layers' bias + ReLU,
+  are fused kernels compiled on first use (:mod:`virdo.native`; ``RefineConfig.fused_kernels``; PyTorch
+  ops where no C compiler is found). ``dtype="float32"`` gives the exact path.
 - On CPU the SDF pass runs a cache-sized chunk of particles at a time (forward, loss and backward
   together; ``RefineConfig.chunk``). With ``torch.get_num_threads() > 1`` the chunks are split over that
   many threads, each running its products on one intra-op thread (``RefineEngine.split_particles``): the
@@ -109,6 +112,7 @@ from virdo.losses import (
     normal_alignment,
 )
 from virdo.model import Virdo
+from virdo.native import NativeKernels, kernels
 
 __all__ = [
     "DeformedSDF",
@@ -153,12 +157,15 @@ class RefineConfig:
         eps_out / eps_in: the offsets (normalized units; ``virdo.data.SupervisionConfig`` defaults).
         nominal_points: nominal points kept for the correspondence term (k-d tree).
         normal_term: include lambda_7's normal aligning term (needs the SDF's input gradient).
-        chunk: particles per SDF pass (forward, loss and backward together, so the activations stay in
-            cache: on a 2-core CPU 10 particles x 500 points ran ~30 % faster than all 40 at once); 0 = all;
-            ``None``: on CPU as many as keep ~16 MB of activations (8 at the paper's sizes), all on CUDA.
-            With particles split over threads the chunk count is rounded up to a multiple of the threads.
+        chunk: particles per SDF pass (forward, loss and backward together); 0 = all; ``None``: on CPU
+            as many as keep ~64 MB of activations (32 at the paper's sizes: 40 particles go as 2 x 20), all
+            on CUDA. Fewer, larger passes win on CPU (each pass costs ~100 op dispatches; 20 particles per
+            pass ran ~8 % faster than 8 on 2 cores), past that size the passes outgrow the caches. With
+            particles split over threads the chunk count is rounded up to a multiple of the threads.
         dtype: ``"auto"`` (bfloat16 where native and the networks are at least 128 wide, else float32),
             ``"bfloat16"`` or ``"float32"``.
+        fused_kernels: with bfloat16 on CPU, run the short products and their ReLU masks as fused
+            kernels (:mod:`virdo.native`; PyTorch ops where they cannot be built).
         weights / loss: lambda_5..lambda_8 and delta (:mod:`virdo.losses`).
     """
 
@@ -172,6 +179,7 @@ class RefineConfig:
     normal_term: bool = True
     chunk: int | None = None
     dtype: Literal["auto", "bfloat16", "float32"] = "auto"
+    fused_kernels: bool = True
     weights: LossWeights = field(default_factory=LossWeights)
     loss: LossOptions = field(default_factory=LossOptions)
 
@@ -396,7 +404,9 @@ class _ObjectNet:
     split into hi and lo parts: float32 accuracy of coordinates and SDF values with bf16 products.
     """
 
-    def __init__(self, model: Virdo, alpha: Tensor, dtype: torch.dtype) -> None:
+    def __init__(
+        self, model: Virdo, alpha: Tensor, dtype: torch.dtype, kern: NativeKernels | None = None
+    ) -> None:
         with torch.no_grad():
             params = model.object_params(alpha.reshape(1, -1))
         n_layers = len(model.object_hypo.layer_sizes)
@@ -406,6 +416,8 @@ class _ObjectNet:
         w0 = ws[0]  # (H0, 3)
         _, first = _first_layer_operands(torch.zeros(1, 3), w0, bs[0], dtype, 1, 1)  # (H0, 4 | 11)
         self.first_t = first.t().contiguous()  # (4 | 11, H0) for [x, 1] @ [W, b]^T
+        #: fused kernels for D's products with this net (bf16 on CPU; :func:`_sdf_forward`)
+        self.kernels = kern if dtype == torch.bfloat16 else None
         self.hidden = [ws[i].contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (out, in)
         self.hidden_fw = [_PackedLinear(w, bs[i + 1].to(dtype), 4096) for i, w in enumerate(self.hidden)]
         lh, ll = _hi_lo(ws[-1], dtype)  # (1, H)
@@ -444,7 +456,8 @@ class _SdfTape:
     """What :func:`_sdf_forward` keeps for :func:`_sdf_backward` (compute dtype unless noted): ``xt`` the
     first layer's operand ``(1, 4 | 11, N)``, ``vt = grad O(x')`` ``(n, 3, N)`` float32, D's weights
     ``ws[i] (n, out, in)`` and contiguous transposes ``wts[i] = W_i^T`` (``i >= 1``), the activations
-    ``hs[i] = h_i`` and ``us[i] = u~_i`` of ``J_D^T v`` (feature-major)."""
+    ``hs[i] = h_i`` and ``us[i] = u~_i`` of ``J_D^T v`` (feature-major); with the fused kernels, float32
+    ``W_0`` and ``W_{L-1}^T`` ``(n, width, 3)`` for theirs."""
 
     dtype: torch.dtype
     need_grad_x: bool
@@ -454,6 +467,9 @@ class _SdfTape:
     wts: list[Tensor]
     hs: list[Tensor]
     us: list[Tensor]
+    kernels: NativeKernels | None = None
+    w0_f32: Tensor | None = None
+    w_last_t_f32: Tensor | None = None
 
 
 def _sdf_forward(
@@ -474,8 +490,13 @@ def _sdf_forward(
       masks);
     - (A) ``delta = dL/ddx + dL/ds * v`` is backpropagated through D as usual;
     - (B) ``dL/dg`` is backpropagated through the linear chain ``J_D^T v`` (weights only).
+
+    With the object net's fused kernels (bf16 on CPU, :mod:`virdo.native`) the products with 3 terms and
+    their ReLU or mask (D's first layer, ``W_{L-1}^T v`` here, two in the backward) and the hidden layers'
+    bias + ReLU are one pass each, in float32 from the float32 weights.
     """
     dt = obj.dtype
+    kern = obj.kernels
     n_layers = len(wb) // 2
     last = n_layers - 1
     raw = list(wb[0::2])  # (n, out, in), as generated
@@ -484,10 +505,19 @@ def _sdf_forward(
     n, npts = ws[0].shape[0], x.shape[0]
     xt, w0 = _first_layer_operands(x.t()[None], raw[0], bs[0], dt, 1, 2)  # (1, 4|11, N), (n, H0, 4|11)
     hs: list[Tensor] = []  # D's hidden activations h_0 .. h_{L-2}, (n, width, N)
-    h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
+    w0_f32 = w_last_t_f32 = None
+    if kern is not None:
+        w0_f32 = raw[0].float().contiguous()
+        w_last_t_f32 = raw[last].float().transpose(1, 2).contiguous()
+        h = kern.small_k(w0_f32, x.t().contiguous()[None], bias=bs[0].float().contiguous(), relu=True)
+    else:
+        h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
     hs.append(h)
     for i in range(1, last):
-        h = _relu_(torch.baddbmm(bs[i].to(dt)[:, :, None], ws[i], h))
+        if kern is not None:
+            h = kern.bias_relu_(torch.bmm(ws[i], h), bs[i].float().contiguous())
+        else:
+            h = _relu_(torch.baddbmm(bs[i].to(dt)[:, :, None], ws[i], h))
         hs.append(h)
     dxt = _output_layer(h, raw[last], bs[last], dt)  # (n, 3, N) float32
     dx = dxt.transpose(1, 2)
@@ -501,13 +531,14 @@ def _sdf_forward(
     if need_grad_x:
         u = vt.to(dt)
         us.append(u)  # u~_{L-1} = v (the output layer is linear: no mask)
-        y = torch.bmm(wts[last], u)
-        for i in range(last - 1, 0, -1):
-            u = _mask_(y, hs[i])
+        if kern is not None and w_last_t_f32 is not None:
+            u = kern.small_k(w_last_t_f32, vt.contiguous(), mask=hs[last - 1])
+        else:
+            u = _mask_(torch.bmm(wts[last], u), hs[last - 1])
+        for i in range(last - 1, 0, -1):  # u = u~_i
             us.append(u)
-            y = torch.bmm(wts[i], u)
-        u = _mask_(y, hs[0])
-        us.append(u)
+            u = _mask_(torch.bmm(wts[i], u), hs[i - 1])
+        us.append(u)  # u~_0
         w0h, w0l = _hi_lo(raw[0].transpose(1, 2), dt)  # (n, 3, H0)
         if w0l is None:
             gdt = torch.bmm(w0h.contiguous(), u)
@@ -518,7 +549,8 @@ def _sdf_forward(
     else:
         g = torch.zeros(n, npts, 3, device=x.device)
     us.reverse()  # us[i] = u~_i
-    return s, dx.contiguous(), g, _SdfTape(dt, need_grad_x, xt, vt, ws, wts, hs, us)
+    tape = _SdfTape(dt, need_grad_x, xt, vt, ws, wts, hs, us, kern, w0_f32, w_last_t_f32)
+    return s, dx.contiguous(), g, tape
 
 
 def _sdf_backward(
@@ -536,6 +568,7 @@ def _sdf_backward(
     """
     dt = tape.dtype
     xt, vt, ws, wts, hs, us = tape.xt, tape.vt, tape.ws, tape.wts, tape.hs, tape.us
+    kern = tape.kernels
     n_layers = len(ws)
     last = n_layers - 1
     n = ws[0].shape[0]
@@ -557,7 +590,10 @@ def _sdf_backward(
         else:
             gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2))
         gb[i] = d_a.sum(dim=2)
-        d_a = _mask_(torch.bmm(wts[i], d_a), hs[i - 1])
+        if i == last and kern is not None and tape.w_last_t_f32 is not None:
+            d_a = kern.small_k(tape.w_last_t_f32, delta.contiguous(), mask=hs[i - 1])
+        else:
+            d_a = _mask_(torch.bmm(wts[i], d_a), hs[i - 1])
     # (B): dL/dg through y_i = W_i^T u~_i (u~_i = m_i u_i for i < L-1), g = v + y_0
     if tape.need_grad_x and grad_g is not None:
         d_y = grad_g.transpose(1, 2).to(dt)  # (n, 3, N)
@@ -566,7 +602,10 @@ def _sdf_backward(
             gw[i].baddbmm_(us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
             if i == last:
                 break
-            d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
+            if i == 0 and kern is not None and tape.w0_f32 is not None:
+                d_y = kern.small_k(tape.w0_f32, grad_g.transpose(1, 2).contiguous(), mask=hs[0])
+            else:
+                d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
     grads = [t for i in range(n_layers) for t in (gw[i], gb[i])]
     if out is None:
         return grads
@@ -697,7 +736,7 @@ def _chunk_pool(workers: int) -> ThreadPoolExecutor:
 _MALLOC_TUNED = False
 
 #: glibc ``mallopt`` parameters and the values :func:`_keep_freed_memory` sets (bytes)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
 _MMAP_THRESHOLD = 32 << 20  # glibc's own upper limit for the dynamic threshold (64-bit)
 _TRIM_THRESHOLD = 256 << 20
 
@@ -706,13 +745,16 @@ def _keep_freed_memory() -> None:
     """Let glibc's allocator keep freed blocks for reuse instead of returning them to the OS (once per
     process, Linux/glibc only; a no-op elsewhere or when ``mallopt`` is not available).
 
-    Every chunk pass allocates and frees a few MB of activations (2 MB per ``(8, 256, 500)`` bf16 tensor).
+    Every chunk pass allocates and frees MBs of activations (5 MB per ``(20, 256, 500)`` bf16 tensor).
     With glibc's defaults blocks of that size are ``mmap``-ed or trimmed back to the OS when freed, so
     the next pass takes a page fault per 4 KB page it touches (measured: ~45k faults per filter step with
     one thread, ~160k with the particles split over two threads, whose arenas shrink and grow too).
     ``M_MMAP_THRESHOLD`` = 32 MB (serve those blocks from the heap) and ``M_TRIM_THRESHOLD`` = 256 MB
-    (keep up to that much free memory at a heap's top) remove them. The cost is memory the process keeps
-    after a Refine (bounded by the peak of one epoch's tensors, tens of MB at the paper's sizes).
+    (keep up to that much free memory at a heap's top) remove them, and ``M_ARENA_MAX`` = 1 keeps the
+    chunk threads' blocks in the main heap too: a thread's own arena grows in heaps of at most 64 MB that
+    are unmapped again when emptied (~30k faults per step with 20-particle passes). The cost is memory the
+    process keeps after a Refine (bounded by the peak of one epoch's tensors, ~100 MB at the paper's sizes)
+    and one allocator lock for all threads (the passes allocate a few hundred blocks each).
     """
     global _MALLOC_TUNED
     with _POOL_LOCK:
@@ -729,6 +771,7 @@ def _keep_freed_memory() -> None:
         mallopt.restype = ctypes.c_int
         mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
         mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+        mallopt(_M_ARENA_MAX, 1)
 
 
 @dataclass
@@ -788,7 +831,8 @@ class RefineEngine:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         if self.device.type == "cpu":
             _keep_freed_memory()
-        self.obj = _ObjectNet(model, self.alpha, self.dtype)
+        fused = self.dtype == torch.bfloat16 and self.device.type == "cpu" and self.config.fused_kernels
+        self.obj = _ObjectNet(model, self.alpha, self.dtype, kernels() if fused else None)
         self.tree: cKDTree | None = None
         self.nominal: Tensor | None = None
         if nominal is not None:
@@ -980,13 +1024,13 @@ class RefineEngine:
         return min(torch.get_num_threads(), chunks)
 
     def _auto_chunk(self, points: int) -> int:
-        """Particles per SDF pass: all on CUDA; on CPU as many as keep ~16 MB of activations (8 tensors of
-        ``points x width`` per particle), 8 for the paper's sizes with 500 points."""
+        """Particles per SDF pass: all on CUDA; on CPU as many as keep ~64 MB of activations (8 tensors of
+        ``points x width`` per particle), 32 for the paper's sizes with 500 points."""
         if self.device.type != "cpu":
             return 0
         widest = max(*self.model.cfg.object_hidden, *self.model.cfg.deform_hidden)
         per_particle = 8 * points * widest * (2 if self.dtype == torch.bfloat16 else 4)
-        return max(1, (16 << 20) // per_particle)
+        return max(1, (64 << 20) // per_particle)
 
     def _now(self) -> float:
         if self.device.type == "cuda":

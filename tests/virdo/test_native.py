@@ -1,0 +1,172 @@
+"""The fused Refine kernels (virdo/native.py, virdo/kernels.c): numbers, argument checks, build, fallback."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from virdo import native
+from virdo.filter import RefineConfig, RefineEngine, _mask_, _native_bf16
+from virdo.model import Virdo, VirdoConfig
+
+needs_cc = pytest.mark.skipif(native._compiler() is None, reason="no C compiler on this machine")
+
+
+@pytest.fixture(scope="module")
+def kern() -> native.NativeKernels:
+    k = native.kernels()
+    if k is None:
+        pytest.skip("native kernels not available here")
+    return k
+
+
+def _bf16_close(got: torch.Tensor, want: torch.Tensor) -> None:
+    """Equal up to one bfloat16 rounding of the float32 result (2^-8 relative)."""
+    assert got.dtype == torch.bfloat16 and got.shape == want.shape
+    err = (got.float() - want).abs()
+    assert (err <= want.abs() * 2**-8 + 1e-30).all(), err.max().item()
+
+
+@pytest.mark.parametrize("k", [3, 4, 1])
+def test_small_k_matches_float32_products(kern: native.NativeKernels, k: int) -> None:
+    gen = torch.Generator().manual_seed(k)
+    b, r, p = 3, 17, 600  # p > the kernel's block of 512 points
+    w = torch.randn(b, r, k, generator=gen)
+    u = torch.randn(b, k, p, generator=gen)
+    bias = torch.randn(b, r, generator=gen)
+    h = torch.randn(b, r, p, generator=gen).to(torch.bfloat16)
+    prod = torch.bmm(w, u)
+    _bf16_close(kern.small_k(w, u), prod)
+    _bf16_close(kern.small_k(w, u, bias=bias, relu=True), (prod + bias[:, :, None]).relu())
+    masked = kern.small_k(w, u, mask=h)
+    _bf16_close(masked, prod * (h.float() > 0))
+    assert (masked.float()[h.float() <= 0] == 0).all()
+    shared = u[:1]
+    _bf16_close(kern.small_k(w, shared), torch.bmm(w, shared.expand(b, -1, -1)))
+
+
+def test_small_k_mask_is_the_torch_mask(kern: native.NativeKernels) -> None:
+    """Where the filter uses it, the fused product + mask equals the PyTorch ops it replaces, up to the
+    bf16 rounding of the inputs those ops use."""
+    gen = torch.Generator().manual_seed(5)
+    w, u = torch.randn(4, 64, 3, generator=gen), torch.randn(4, 3, 100, generator=gen)
+    h = torch.randn(4, 64, 100, generator=gen).to(torch.bfloat16)
+    ref = _mask_(torch.bmm(w.to(torch.bfloat16), u.to(torch.bfloat16)), h).float()
+    got = kern.small_k(w, u, mask=h).float()
+    assert torch.equal(got == 0, ref == 0)
+    assert (got - ref).abs().max().item() <= 0.02 * ref.abs().max().item()
+
+
+def test_bias_relu_in_place(kern: native.NativeKernels) -> None:
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(2, 5, 700, generator=gen).to(torch.bfloat16)
+    bias = torch.randn(2, 5, generator=gen)
+    want = (x.float() + bias[:, :, None]).relu()
+    out = kern.bias_relu_(x, bias)
+    assert out is x
+    _bf16_close(x, want)
+
+
+def test_bad_arguments_are_refused_before_any_memory_is_touched(kern: native.NativeKernels) -> None:
+    w, u = torch.randn(2, 4, 3), torch.randn(2, 3, 10)
+    with pytest.raises(ValueError, match="u must be"):
+        kern.small_k(w, torch.randn(2, 4, 10))
+    with pytest.raises(ValueError, match=r"argument w: need a contiguous CPU torch\.float32"):
+        kern.small_k(w.double(), u)
+    with pytest.raises(ValueError, match=r"argument u: .*contiguous: False"):
+        kern.small_k(w, torch.randn(2, 10, 3).transpose(1, 2))
+    with pytest.raises(ValueError, match="argument mask"):
+        kern.small_k(w, u, mask=torch.zeros(2, 4, 10))  # float32, not bf16
+    with pytest.raises(ValueError, match="argument bias"):
+        kern.small_k(w, u, bias=torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="not supported"):
+        kern.small_k(torch.randn(1, 2, 9), torch.randn(1, 9, 4))
+    with pytest.raises(ValueError, match="argument x"):
+        kern.bias_relu_(torch.zeros(1, 2, 3), torch.zeros(1, 2))
+
+
+@needs_cc
+def test_build_from_scratch_into_the_cache_dir(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path))
+    k = native._load()
+    assert k is not None and k.path.parent == tmp_path / "kernels" and k.path.is_file()
+    assert not [p for p in k.path.parent.iterdir() if p != k.path]  # no temporary left behind
+    again = native._load()  # the built file is reused
+    assert again is not None and again.path == k.path
+    w, u = torch.ones(1, 1, 3), torch.ones(1, 3, 2)
+    assert again.small_k(w, u).float().tolist() == [[[3.0, 3.0]]]
+
+
+def test_no_compiler_or_disabled_means_no_kernels(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    assert native._load() is None
+    monkeypatch.setenv("RIG_NATIVE_KERNELS", "0")
+    assert native.kernels() is None
+
+
+@needs_cc
+def test_a_failing_build_warns_once_and_leaves_nothing(tmp_path, monkeypatch, caplog) -> None:
+    bad = tmp_path / "kernels.c"
+    bad.write_text("this is not C\n")
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "SOURCE", bad)
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        assert native._load() is None
+    assert "native Refine kernels not built" in caplog.text and "PyTorch ops" in caplog.text
+    assert not list((tmp_path / "cache" / "kernels").iterdir())
+
+
+@needs_cc
+def test_a_broken_compiler_is_a_warning_not_a_crash(tmp_path, monkeypatch, caplog) -> None:
+    fake = tmp_path / "fakecc"
+    fake.write_text("#!/bin/sh\necho 'fakecc 1.0'\nexit 0\n")  # --version works, builds nothing
+    fake.chmod(0o755)
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "_compiler", lambda: str(fake))
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        assert native._load() is None
+    assert "not built" in caplog.text
+
+
+def test_refine_with_and_without_fused_kernels_agree(kern: native.NativeKernels) -> None:
+    """Same particles (up to bf16 rounding) with the kernels and with the PyTorch ops they replace; the
+    float32 path never uses them."""
+    if not _native_bf16(torch.device("cpu")):
+        pytest.skip("no native bfloat16 on this CPU")
+    torch.manual_seed(0)
+    cfg = VirdoConfig.preset("tiny", num_objects=1, num_contact_latents=2)
+    model = Virdo(cfg).eval()
+    for q in model.parameters():
+        q.requires_grad_(False)
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(0, 0.3, (300, 3)).astype(np.float32)
+    normals = cloud / np.linalg.norm(cloud, axis=1, keepdims=True)
+    c0 = rng.normal(0, 0.05, (6, cfg.contact_dim)).astype(np.float32)
+    pose = np.array([0.4, 0, 0.1, 0, 0, 0, 1], np.float32)
+    out = {}
+    for fused in (True, False):
+        rc = RefineConfig(epochs=3, points=100, dtype="bfloat16", fused_kernels=fused)
+        eng = RefineEngine(model, model.object_code(0), cloud, rc, np.random.default_rng(1))
+        assert (eng.obj.kernels is not None) == fused
+        out[fused] = eng.refine(c0, np.ones(6, np.float32), pose, cloud, normals)
+    moved = np.abs(out[False].particles.numpy() - c0).max()
+    assert moved > 1e-4
+    assert np.abs(out[True].particles.numpy() - out[False].particles.numpy()).max() <= 0.05 * moved
+    assert torch.allclose(out[True].loss, out[False].loss, rtol=0.02)
+    f32 = RefineEngine(model, model.object_code(0), cloud, RefineConfig(dtype="float32"))
+    assert f32.obj.kernels is None
+
+
+def test_compiler_lookup_prefers_cc_env(monkeypatch) -> None:
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("CC", cc)
+    assert native._compiler() == cc
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    assert native._compiler() != "/nonexistent/cc"
