@@ -473,6 +473,7 @@ def _run_deterministic(model: Virdo, alpha: Tensor, traj: EvalTrajectory, tick: 
     """w/o c_t: z_t = F(f_t, p_t), prediction through A with the action (module doc)."""
     dev = alpha.device
     empty = torch.zeros(1, 0, device=dev)
+    nominal = NominalSDF(model, alpha)  # O's weights, generated once for every step's SDFs
     out = []
     for t, s in enumerate(traj.steps):
         t0 = time.perf_counter()
@@ -480,14 +481,14 @@ def _run_deterministic(model: Virdo, alpha: Tensor, traj: EvalTrajectory, tick: 
         p = torch.as_tensor(s.pose, dtype=torch.float32, device=dev)[None]
         with torch.no_grad():
             z = model.force_code(f, empty, p)
-            est = DeformedSDF(model, alpha, z[0])
+            est = DeformedSDF(model, alpha, z[0], nominal)
             pred = wrench = None
             if t + 1 < len(traj.steps):
                 nxt = traj.steps[t + 1]
                 a = torch.as_tensor(nxt.action, dtype=torch.float32, device=dev)[None]
                 f1, _ = model.predict(alpha[None], z, a)
                 p1 = torch.as_tensor(nxt.pose, dtype=torch.float32, device=dev)[None]
-                pred = DeformedSDF(model, alpha, model.force_code(f1, empty, p1)[0])
+                pred = DeformedSDF(model, alpha, model.force_code(f1, empty, p1)[0], nominal)
                 wrench = f1[0].cpu().numpy().astype(np.float64)
         out.append(_StepOutput(est, pred, wrench, time.perf_counter() - t0))
         tick()

@@ -247,40 +247,60 @@ class FilterConfig:
 # ------------------------------------------------------------------------------------------------------------
 
 
-class DeformedSDF:
-    """``SDF(x) = O(x + D(x | Psi_d(z, alpha)))`` as a callable ``(K, 3) -> (K,)`` (float32, the exact path).
-
-    The generated weights of O and D are computed once at construction.
-    """
-
-    def __init__(self, model: Virdo, alpha: Tensor, z: Tensor) -> None:
-        self.model = model
-        self.alpha = alpha.detach().reshape(1, -1)
-        self.z = z.detach().reshape(1, -1)
-        with torch.no_grad():
-            self._op = model.object_params(self.alpha)
-            self._dp = model.deform_params(self.alpha, self.z)
-
-    def __call__(self, x: Tensor) -> Tensor:
-        s, _ = self.model.deformed_sdf(x.reshape(1, -1, 3), self.alpha, self.z, self._op, self._dp)
-        return s[0]
-
-    def deformation(self, x: Tensor) -> Tensor:
-        """``D(x)``: ``(K, 3) -> (K, 3)``."""
-        return self.model.deformation(x.reshape(1, -1, 3), self.alpha, self.z, self._dp)[0]
-
-
 class NominalSDF:
-    """The undeformed shape ``O(x | Psi_o(alpha))`` as ``(K, 3) -> (K,)``: the rigid-body baseline."""
+    """The undeformed shape ``O(x | Psi_o(alpha))`` as ``(K, 3) -> (K,)``: the rigid-body baseline.
+
+    O's generated weights are computed on first use, once (:attr:`object_params`)."""
 
     def __init__(self, model: Virdo, alpha: Tensor) -> None:
         self.model = model
         self.alpha = alpha.detach().reshape(1, -1)
-        with torch.no_grad():
-            self._op = model.object_params(self.alpha)
+        self._op: dict[str, Tensor] | None = None
+
+    @property
+    def object_params(self) -> dict[str, Tensor]:
+        """Psi_o(alpha): O's weights and biases."""
+        if self._op is None:
+            with torch.no_grad():
+                self._op = self.model.object_params(self.alpha)
+        return self._op
 
     def __call__(self, x: Tensor) -> Tensor:
-        return self.model.object_sdf(x.reshape(1, -1, 3), self.alpha, self._op)[0]
+        return self.model.object_sdf(x.reshape(1, -1, 3), self.alpha, self.object_params)[0]
+
+
+class DeformedSDF:
+    """``SDF(x) = O(x + D(x | Psi_d(z, alpha)))`` as a callable ``(K, 3) -> (K,)`` (float32, the exact path).
+
+    The generated weights of D are computed on first use, once; O's come from ``nominal`` (the object's
+    :class:`NominalSDF`, shared by every estimate and prediction of a filter; its own by default). A filter
+    step that is not meshed or queried never generates them (~10 ms of hyper-network products at the
+    paper's sizes).
+    """
+
+    def __init__(self, model: Virdo, alpha: Tensor, z: Tensor, nominal: NominalSDF | None = None) -> None:
+        self.model = model
+        self.alpha = alpha.detach().reshape(1, -1)
+        self.z = z.detach().reshape(1, -1)
+        self.nominal = nominal if nominal is not None else NominalSDF(model, self.alpha)
+        self._dp: dict[str, Tensor] | None = None
+
+    @property
+    def deform_params(self) -> dict[str, Tensor]:
+        """Psi_d(z, alpha): D's weights and biases."""
+        if self._dp is None:
+            with torch.no_grad():
+                self._dp = self.model.deform_params(self.alpha, self.z)
+        return self._dp
+
+    def __call__(self, x: Tensor) -> Tensor:
+        op = self.nominal.object_params
+        s, _ = self.model.deformed_sdf(x.reshape(1, -1, 3), self.alpha, self.z, op, self.deform_params)
+        return s[0]
+
+    def deformation(self, x: Tensor) -> Tensor:
+        """``D(x)``: ``(K, 3) -> (K, 3)``."""
+        return self.model.deformation(x.reshape(1, -1, 3), self.alpha, self.z, self.deform_params)[0]
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -1292,6 +1312,8 @@ class ParticleFilter:
         self.alpha = a
         self.rng = np.random.default_rng(seed)
         self.engine = RefineEngine(model, a, nominal, self.config.refine, self.rng)
+        #: the object's undeformed shape; its O weights are shared by every estimate's and prediction's SDF
+        self.nominal_sdf = NominalSDF(model, a)
         self.reset()
 
     def reset(self) -> None:
@@ -1307,7 +1329,7 @@ class ParticleFilter:
         self._last: Estimate | None = None
 
     def _sdf(self, z: Tensor) -> DeformedSDF:
-        return DeformedSDF(self.model, self.alpha, z)
+        return DeformedSDF(self.model, self.alpha, z, self.nominal_sdf)
 
     def estimate(
         self,

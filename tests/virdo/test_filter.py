@@ -20,8 +20,10 @@ from protocols.base import apply_action as protocol_apply_action
 from virdo import losses as virdo_losses
 from virdo.data import NominalSampler, synthetic_training_data
 from virdo.filter import (
+    DeformedSDF,
     FilterConfig,
     FilterError,
+    NominalSDF,
     ObjectCodeResult,
     ParticleFilter,
     RefineConfig,
@@ -179,6 +181,23 @@ def test_engine_sdf_and_gradients_match_autograd_double_backward(dtype: str) -> 
         pts, eng.deform_weights(model.force_code(f[None].expand(n, 6), c0, p[None].expand(n, -1))), False
     )
     assert torch.allclose(s2, s.detach(), atol=1e-6) and torch.equal(g2, torch.zeros_like(g2))
+
+
+def test_sdfs_generate_their_weights_on_first_use_and_share_the_object_net() -> None:
+    torch.manual_seed(0)
+    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
+    model = Virdo(cfg).eval()
+    alpha, z = model.object_code(1).detach(), torch.randn(cfg.force_code_dim)
+    x = torch.rand(30, 3) * 1.6 - 0.8
+    nominal = NominalSDF(model, alpha)
+    a, b = DeformedSDF(model, alpha, z, nominal), DeformedSDF(model, alpha, z * 0.5, nominal)
+    assert nominal._op is None and a._dp is None  # nothing generated yet
+    with torch.no_grad():
+        want, _ = model.deformed_sdf(x[None], alpha[None], z[None])
+    assert torch.allclose(a(x), want[0], atol=1e-6)
+    assert a.deform_params is a.deform_params and b.nominal.object_params is a.nominal.object_params
+    assert torch.allclose(DeformedSDF(model, alpha, z)(x), want[0], atol=1e-6)  # its own nominal
+    assert torch.allclose(nominal(x), model.object_sdf(x[None], alpha[None])[0], atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
