@@ -17,6 +17,7 @@
 static inline uint16_t to_bf16(float f) {
     uint32_t x;
     memcpy(&x, &f, sizeof x);
+    if ((x & 0x7FFFFFFFu) > 0x7F800000u) return (uint16_t)((x >> 16) | 0x40u); /* NaN stays a (quiet) NaN */
     x += 0x7FFFu + ((x >> 16) & 1u);
     return (uint16_t)(x >> 16);
 }

@@ -170,3 +170,30 @@ def test_compiler_lookup_prefers_cc_env(monkeypatch) -> None:
     assert native._compiler() == cc
     monkeypatch.setenv("CC", "/nonexistent/cc")
     assert native._compiler() != "/nonexistent/cc"
+
+
+def test_rounding_is_torch_s_including_nan_and_inf(kern: native.NativeKernels) -> None:
+    vals = torch.tensor(
+        [
+            1.0,
+            -2.5,
+            1 + 2**-8,
+            1 + 3 * 2**-9,
+            3.0e38,
+            -3.4e38,
+            float("inf"),
+            float("-inf"),
+            float("nan"),
+            1e-40,
+        ]
+    )
+    nan_all_ones = torch.tensor([0x7FFFFFFF], dtype=torch.int32).view(torch.float32)
+    vals = torch.cat([vals, nan_all_ones])
+    u = vals.reshape(1, 1, -1)
+    got = kern.small_k(torch.ones(1, 1, 1), u)[0, 0]
+    want = vals.to(torch.bfloat16)
+    finite = torch.isfinite(want)
+    assert torch.equal(got[finite].view(torch.int16), want[finite].view(torch.int16))
+    assert torch.equal(torch.isnan(got), torch.isnan(want)) and torch.equal(
+        torch.isinf(got), torch.isinf(want)
+    )
