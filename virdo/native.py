@@ -46,11 +46,16 @@ _MACHINES = ("x86_64", "AMD64", "arm64", "aarch64")
 
 
 def cache_dir() -> Path:
-    """Where built kernels are kept: ``$RIG_CACHE_DIR``, ``$XDG_CACHE_HOME/rig`` or ``~/.cache/rig``."""
+    """Where built kernels are kept: ``$RIG_CACHE_DIR``, ``$XDG_CACHE_HOME/rig`` or ``~/.cache/rig`` (a
+    per-user folder in the temporary directory where there is no home)."""
     if os.environ.get("RIG_CACHE_DIR"):
         return Path(os.environ["RIG_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "rig"
+    if os.environ.get("XDG_CACHE_HOME"):
+        return Path(os.environ["XDG_CACHE_HOME"]) / "rig"
+    try:
+        return Path.home() / ".cache" / "rig"
+    except RuntimeError:  # no home directory to be found
+        return Path(tempfile.gettempdir()) / f"rig-cache-{os.getuid() if hasattr(os, 'getuid') else 0}"
 
 
 class NativeKernels:

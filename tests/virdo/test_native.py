@@ -197,3 +197,24 @@ def test_rounding_is_torch_s_including_nan_and_inf(kern: native.NativeKernels) -
     assert torch.equal(torch.isnan(got), torch.isnan(want)) and torch.equal(
         torch.isinf(got), torch.isinf(want)
     )
+
+
+def test_cache_dir_order(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "a"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "b"))
+    assert native.cache_dir() == tmp_path / "a"
+    monkeypatch.delenv("RIG_CACHE_DIR")
+    assert native.cache_dir() == tmp_path / "b" / "rig"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert native.cache_dir() == tmp_path / "home" / ".cache" / "rig"
+
+
+@needs_cc
+def test_an_unwritable_cache_is_a_warning(tmp_path, monkeypatch, caplog) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("RIG_CACHE_DIR", str(blocker))  # mkdir under a file fails
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        assert native._load() is None
+    assert "not built" in caplog.text
