@@ -300,24 +300,24 @@ def test_nearest_nominal_candidates_are_exact() -> None:
 
 
 _FAULTS_SCRIPT = """
-import random, resource, sys
+import ctypes, resource, sys
 import torch
 if sys.argv[1] == "tuned":
     from virdo.filter import _keep_freed_memory
     _keep_freed_memory()
     _keep_freed_memory()  # once per process: the second call is a no-op
-def rounds():  # chunk-pass-like traffic: 0.5-12 MB buffers, a few live at a time
-    rnd = random.Random(0)
-    live = []
-    for _ in range(200):
-        live.append(torch.empty(rnd.randint(1 << 17, 3 << 20)).fill_(1.0))
-        if len(live) > 6 or rnd.random() < 0.3:
-            live.pop(rnd.randrange(len(live)))
+else:  # glibc's default thresholds, held fixed (its dynamic mmap threshold depends on the heap's history)
+    mallopt = ctypes.CDLL(None).mallopt
+    mallopt(-3, 128 * 1024)  # M_MMAP_THRESHOLD
+    mallopt(-1, 128 * 1024)  # M_TRIM_THRESHOLD
+def chunk_pass():  # a chunk pass's traffic: a dozen 1-5 MB activations, all freed at its end
+    live = [torch.empty((1 + i % 5) << 18).fill_(1.0) for i in range(12)]
     live.clear()
-rounds()
-rounds()
+for _ in range(3):
+    chunk_pass()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-rounds()
+for _ in range(10):
+    chunk_pass()
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
@@ -328,8 +328,8 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 )
 def test_freed_activations_are_reused_with_few_page_faults() -> None:
     """The engine's allocator setting (:func:`_keep_freed_memory`) keeps freed few-MB buffers for reuse:
-    the same allocation traffic page-faults several times less than with glibc's defaults (each in a fresh
-    process: the setting is process-wide)."""
+    repeated chunk passes page-fault on (nearly) every page with glibc's default thresholds and on next to
+    none with it (each in a fresh process: the setting is process-wide)."""
     root = Path(__file__).resolve().parents[2]
 
     def faults(mode: str) -> int:
@@ -339,7 +339,8 @@ def test_freed_activations_are_reused_with_few_page_faults() -> None:
         return int(out.stdout.split()[-1])
 
     default, tuned = faults("default"), faults("tuned")
-    assert tuned * 3 < default, (default, tuned)
+    touched = 10 * 33 * 256  # 4 KB pages of the 10 measured passes (33 MB each)
+    assert default > touched // 2 and tuned < touched // 50, (default, tuned)
 
 
 def test_chunks_cover_the_particles_evenly() -> None:
