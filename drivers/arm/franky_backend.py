@@ -41,15 +41,16 @@ from typing import Any
 
 import numpy as np
 
-from drivers.arm.base import ArmBackend, ArmReading, MotionResult
-from drivers.arm.panda import errors_text, import_sdk, pose_error
-from drivers.arm.panda import flat_message as _flat
+from drivers.arm.base import ArmReading, MotionResult
+from drivers.arm.franka import FrankaBackend
+from drivers.arm.franka import flat_message as _flat
+from drivers.arm.panda import import_sdk, pose_error
 from rig.errors import DeviceError
 
 SPEED_MARGIN = 0.95
 
 
-class FrankyBackend(ArmBackend):
+class FrankyBackend(FrankaBackend):
     """A Franka Research 3 through franky. ``franky_module`` replaces ``franky`` (for tests).
 
     Args:
@@ -61,7 +62,10 @@ class FrankyBackend(ArmBackend):
     """
 
     backend_name = "fr3"
-    RETRY_S = 0.5
+    robot_name = "FR3"
+    MODES = ("Reflex", "UserStopped", "Guiding", "Other")
+    NOT_READY = "joints locked or FCI not active?"
+    STOP_TIMEOUT_S = 3.0
 
     def __init__(
         self,
@@ -73,34 +77,22 @@ class FrankyBackend(ArmBackend):
         poll_s: float = 0.002,
         gone_after_s: float = 3.0,
     ) -> None:
-        super().__init__()
+        super().__init__(ip, franky_module, gone_after_s)
         if not (isinstance(relative_dynamics_factor, (int, float)) and 0 < relative_dynamics_factor <= 1):
             raise DeviceError(
                 f"FrankyBackend: relative_dynamics_factor must be in (0, 1], got {relative_dynamics_factor!r}"
             )
-        self.ip = ip
         self.relative_dynamics_factor = float(relative_dynamics_factor)
         self.realtime = realtime
         self.poll_s = poll_s
-        self.gone_after_s = gone_after_s
-        self._lost_since: float | None = None
-        self._retry_at = 0.0
-        self._module_given = franky_module
-        self._sdk: Any = None
-        self._robot: Any = None
-        self._lock = threading.RLock()  # guards self._robot (replaced on reconnect)
-        self._motion_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
-        self._moving = False
-        self._error = ""
-        self._last: ArmReading | None = None
-
-    def __repr__(self) -> str:
-        return f"FrankyBackend({self.ip!r})"
 
     # --- lifecycle ----------------------------------------------------------------------------------------
+    def load_sdk(self) -> Any:
+        return self._module_given or import_sdk("franky", "fr3", "fr3")
+
+    def _connection_errors(self) -> tuple[type[BaseException], ...]:
+        return (self._sdk.Exception, RuntimeError)
+
     def _open_robot(self) -> Any:
         sdk = self._sdk
         config = sdk.RealtimeConfig.Enforce if self.realtime else sdk.RealtimeConfig.Ignore
@@ -119,89 +111,17 @@ class FrankyBackend(ArmBackend):
                 "are unlocked and that FCI is activated in Desk"
             ) from err
 
-    def _connect(self) -> None:
-        self._sdk = self._module_given or import_sdk("franky", "fr3", "fr3")
-        self._robot = self._open_robot()
-        try:
-            self._last = self._read()
-        except (self._sdk.Exception, RuntimeError) as err:
-            raise DeviceError(f"the FR3 at {self.ip} connected but its state cannot be read: {err}") from err
-
     def _close(self) -> None:
         self._stop.set()
         self._idle.wait(5.0)
         with self._lock:
             self._robot = None  # franky disconnects when its Robot is destroyed
 
-    # --- state ----------------------------------------------------------------------------------------------
-    def _read(self) -> ArmReading:
-        with self._lock:
-            if self._robot is None:
-                raise DeviceError(
-                    f"not connected to the FR3 at {self.ip} (reconnecting failed); recover again"
-                )
-            st = self._robot.state
-        modes = self._sdk.RobotMode
-        error = self._error
-        if not error:
-            flags = errors_text(st.current_errors)
-            if st.robot_mode == modes.Reflex:
-                error = f"reflex: {errors_text(st.last_motion_errors) or flags or 'no flags reported'}"
-            elif st.robot_mode == modes.UserStopped:
-                error = "user stop pressed (release the external activation device, then recover)"
-            elif st.robot_mode == modes.Guiding:
-                error = "the arm is being guided by hand (guiding mode)"
-            elif st.robot_mode == modes.Other:
-                error = "the arm is not ready (mode Other: joints locked or FCI not active?)"
-            elif flags:
-                error = f"robot errors: {flags}"
-        reading = ArmReading(
-            np.array(st.O_T_EE.matrix, dtype=float),
-            np.array(st.q, dtype=float),
-            np.array(st.dq, dtype=float),
-            np.array(st.O_F_ext_hat_K, dtype=float),
-            self._moving,
-            error,
-            time.time_ns(),
-        )
-        self._last = reading
-        return reading
+    # --- state and motion ---------------------------------------------------------------------------------
+    def _state(self, robot: Any) -> tuple[Any, np.ndarray]:
+        st = robot.state
+        return st, np.array(st.O_T_EE.matrix, dtype=float)
 
-    def read_state(self) -> ArmReading:
-        """The arm now. If the robot stops answering, the last pose with the error; once that has lasted
-        ``gone_after_s``, :class:`DeviceError` (the node then dies and drops its liveliness token)."""
-        self.require_connected()
-        if self._lost_since is not None and self._idle.is_set() and time.monotonic() >= self._retry_at:
-            self._reconnect()
-        try:
-            reading = self._read()
-        except (self._sdk.Exception, RuntimeError) as err:  # connection lost: last pose, with the error
-            now = time.monotonic()
-            if self._lost_since is None:
-                self._lost_since, self._retry_at = now, now + self.RETRY_S
-            self._error = self._error or f"the FR3 stopped answering: {_flat(err)}"
-            last = self._last
-            if now - self._lost_since > self.gone_after_s or last is None:
-                raise DeviceError(
-                    f"the FR3 at {self.ip} has not answered for {now - self._lost_since:.1f} s "
-                    f"({_flat(err)}); it is gone"
-                ) from err
-            return ArmReading(
-                last.T_base_wrist, last.q, last.dq, last.external_wrench, False, self._error, time.time_ns()
-            )
-        self._lost_since = None
-        return reading
-
-    def _reconnect(self) -> None:
-        """Replace a dead connection (franky's Robot is unusable after a network error), at most every
-        ``RETRY_S``, never during a motion. The error stays reported until :meth:`recover`."""
-        self._retry_at = time.monotonic() + self.RETRY_S
-        with self._lock:
-            self._robot = None  # release it first: the robot (and franky-sim) serves one client at a time
-            with contextlib.suppress(DeviceError):
-                self._robot = self._open_robot()
-
-    # --- motion ---------------------------------------------------------------------------------------------
     def velocity_factor(self, max_speed: float, max_angular_speed: float) -> float:
         """The motion's velocity factor: franky's per-axis limits times global x motion factor stay under
         ``max_speed / sqrt(3)`` and ``max_angular_speed / sqrt(3)`` (margin included), capped at 1."""
@@ -216,49 +136,26 @@ class FrankyBackend(ArmBackend):
         )
         return max(f, 1e-4)
 
-    def move_to(
+    def _plan(
         self,
+        start: ArmReading,
         T_target: np.ndarray,
         max_speed: float,
         max_angular_speed: float,
-        abort: threading.Event,
         timeout_s: float,
-    ) -> MotionResult:
-        self.require_connected()
-        if not self._motion_lock.acquire(blocking=False):
-            return MotionResult("error", self.read_state(), "another motion is running")
-        try:
-            start = self.read_state()
-            if start.error:
-                return MotionResult("error", start, f"arm is in error ({start.error}); recover first")
-            dist, angle = pose_error(start.T_base_wrist, T_target)
-            shortest = max(dist / max_speed, angle / max_angular_speed)
-            if shortest > timeout_s:
-                return MotionResult(
-                    "timeout",
-                    start,
-                    f"the motion needs at least {shortest:.2f} s at the given speeds, "
-                    f"timeout is {timeout_s:g} s",
-                )
-            self._stop.clear()
-            self._idle.clear()
-            self._moving = True
-            try:
-                return self._run_motion(T_target, max_speed, max_angular_speed, abort, timeout_s)
-            finally:
-                self._moving = False
-                self._idle.set()
-        finally:
-            self._motion_lock.release()
+    ) -> tuple[tuple[float, float], str]:
+        dist, angle = pose_error(start.T_base_wrist, T_target)
+        shortest = max(dist / max_speed, angle / max_angular_speed)
+        if shortest > timeout_s:
+            return (max_speed, max_angular_speed), (
+                f"the motion needs at least {shortest:.2f} s at the given speeds, timeout is {timeout_s:g} s"
+            )
+        return (max_speed, max_angular_speed), ""
 
     def _run_motion(
-        self,
-        T_target: np.ndarray,
-        max_speed: float,
-        max_angular_speed: float,
-        abort: threading.Event,
-        timeout_s: float,
+        self, plan: tuple[float, float], T_target: np.ndarray, abort: threading.Event, timeout_s: float
     ) -> MotionResult:
+        max_speed, max_angular_speed = plan
         sdk = self._sdk
         deadline = time.monotonic() + timeout_s
         try:
@@ -335,11 +232,6 @@ class FrankyBackend(ArmBackend):
                 if "preempted" not in str(err):
                     self._error = _flat(err)
 
-    def stop(self) -> None:
-        self._stop.set()
-        if not self._idle.wait(3.0):
-            raise DeviceError("the FR3's motion did not stop within 3 s")
-
     def recover(self) -> None:
         self.require_connected()
         self.stop()
@@ -358,11 +250,7 @@ class FrankyBackend(ArmBackend):
                 raise DeviceError(f"error recovery failed: {_flat(err)}") from err
         if not ok:
             raise DeviceError("error recovery failed: franky's recover_from_errors() returned False")
-        self._error = ""
-        self._lost_since = None
-        reading = self._read()
-        if reading.error:
-            raise DeviceError(f"error recovery did not clear the error: {reading.error}")
+        self._recovered()
 
 
 class FrankySimProcess:

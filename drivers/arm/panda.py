@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.arm.base import ArmBackend, ArmReading, MotionResult
+from drivers.arm.base import ArmReading, MotionResult
+from drivers.arm.franka import FrankaBackend, errors_text, flat_message
 from rig.errors import DeviceError, MissingExtraError
 from rig.messages import matrix_to_rotvec, rotvec_to_matrix
 
@@ -89,20 +90,6 @@ def column_major_pose(values: Any) -> np.ndarray:
     return T
 
 
-def errors_text(errors: Any) -> str:
-    """libfranka error flags as text (``["cartesian_reflex"]``), or "" when none is set.
-
-    Judged by the printed form: franky's ``Errors`` binding has no truth value (an empty one is truthy).
-    """
-    text = str(errors).strip()
-    return "" if text in ("", "[]") else text
-
-
-def flat_message(err: BaseException) -> str:
-    """An SDK exception's message on one line (libfranka appends lines such as the command success rate)."""
-    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip()) or type(err).__name__
-
-
 class StraightLinePath:
     """The straight-line path from ``T0`` to ``T1`` under a minimum-jerk time law.
 
@@ -142,7 +129,7 @@ def import_sdk(module: str, backend: str, extra: str) -> ModuleType:
         raise MissingExtraError(backend, module, extra) from err
 
 
-class PandaBackend(ArmBackend):
+class PandaBackend(FrankaBackend):
     """A Franka Panda through panda-py. ``panda_module`` replaces ``panda_py`` (tests inject the fake of
     :mod:`drivers.arm.fake_panda`).
 
@@ -158,7 +145,9 @@ class PandaBackend(ArmBackend):
     """
 
     backend_name = "panda"
-    RETRY_S = 0.5
+    robot_name = "Panda"
+    MODES = ("kReflex", "kUserStopped", "kGuiding", "kOther")
+    NOT_READY = "brakes closed or FCI not active?"
 
     def __init__(
         self,
@@ -175,7 +164,7 @@ class PandaBackend(ArmBackend):
         settle_speed: float = 0.005,
         gone_after_s: float = 3.0,
     ) -> None:
-        super().__init__()
+        super().__init__(ip, panda_module, gone_after_s)
         for name, value in (
             ("collision_force_n", collision_force_n),
             ("collision_torque_nm", collision_torque_nm),
@@ -185,7 +174,6 @@ class PandaBackend(ArmBackend):
         ):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise DeviceError(f"PandaBackend: {name} must be a positive number, got {value!r}")
-        self.ip = ip
         self.collision_force_n = float(collision_force_n)
         self.collision_torque_nm = float(collision_torque_nm)
         self.impedance = np.diag([float(impedance_translational)] * 3 + [float(impedance_rotational)] * 3)
@@ -193,23 +181,6 @@ class PandaBackend(ArmBackend):
         self.tolerance_m = tolerance_m
         self.tolerance_rad = tolerance_rad
         self.settle_speed = settle_speed
-        self.gone_after_s = gone_after_s
-        self._lost_since: float | None = None
-        self._retry_at = 0.0
-        self._module_given = panda_module
-        self._sdk: Any = None
-        self._panda: Any = None
-        self._sdk_lock = threading.RLock()  # one libfranka call at a time (state reads vs. motion ticks)
-        self._motion_lock = threading.Lock()
-        self._stop = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
-        self._moving = False
-        self._error = ""
-        self._last: ArmReading | None = None
-
-    def __repr__(self) -> str:
-        return f"PandaBackend({self.ip!r})"
 
     # --- lifecycle ----------------------------------------------------------------------------------------
     def load_sdk(self) -> SimpleNamespace:
@@ -226,17 +197,7 @@ class PandaBackend(ArmBackend):
             Panda=mod.Panda, CartesianImpedance=controllers.CartesianImpedance, RobotMode=libfranka.RobotMode
         )
 
-    def _connect(self) -> None:
-        self._sdk = self.load_sdk()
-        self._panda = self._open()
-        try:
-            self._last = self._read()
-        except RuntimeError as err:
-            raise DeviceError(
-                f"the Panda at {self.ip} connected but its state cannot be read: {err}"
-            ) from err
-
-    def _open(self) -> Any:
+    def _open_robot(self) -> Any:
         """Connect and configure: panda-py's default behaviour, then the rig's collision thresholds."""
         sdk = self._sdk
         try:
@@ -266,113 +227,32 @@ class PandaBackend(ArmBackend):
     def _close(self) -> None:
         self._stop.set()
         self._idle.wait(5.0)
-        with self._sdk_lock:
-            if self._panda is not None:
+        with self._lock:
+            if self._robot is not None:
                 with contextlib.suppress(RuntimeError):  # the connection may be gone; closing must not fail
-                    self._panda.stop_controller()
-            self._panda = None  # panda-py's destructor stops its control thread and disconnects
+                    self._robot.stop_controller()
+            self._robot = None  # panda-py's destructor stops its control thread and disconnects
 
-    # --- state ----------------------------------------------------------------------------------------------
-    def _read(self) -> ArmReading:
-        with self._sdk_lock:
-            if self._panda is None:
-                raise DeviceError(
-                    f"not connected to the Panda at {self.ip} (reconnecting failed); recover again"
-                )
-            st = self._panda.get_state()
-        modes = self._sdk.RobotMode
-        error = self._error
-        if not error:
-            flags = errors_text(st.current_errors)
-            if st.robot_mode == modes.kReflex:
-                error = f"reflex: {errors_text(st.last_motion_errors) or flags or 'no flags reported'}"
-            elif st.robot_mode == modes.kUserStopped:
-                error = "user stop pressed (release the external activation device, then recover)"
-            elif st.robot_mode == modes.kGuiding:
-                error = "the arm is being guided by hand (guiding mode)"
-            elif st.robot_mode == modes.kOther:
-                error = "the arm is not ready (mode Other: brakes closed or FCI not active?)"
-            elif flags:
-                error = f"robot errors: {flags}"
-        reading = ArmReading(
-            column_major_pose(st.O_T_EE),
-            np.asarray(st.q, dtype=float),
-            np.asarray(st.dq, dtype=float),
-            np.asarray(st.O_F_ext_hat_K, dtype=float),
-            self._moving,
-            error,
-            time.time_ns(),
-        )
-        self._last = reading
-        return reading
+    # --- state and motion ---------------------------------------------------------------------------------
+    def _state(self, robot: Any) -> tuple[Any, np.ndarray]:
+        st = robot.get_state()
+        return st, column_major_pose(st.O_T_EE)
 
-    def read_state(self) -> ArmReading:
-        """The arm now. If the robot stops answering, the last pose with the error; once that has lasted
-        ``gone_after_s``, :class:`DeviceError` (the node then dies and drops its liveliness token)."""
-        self.require_connected()
-        if self._lost_since is not None and self._idle.is_set() and time.monotonic() >= self._retry_at:
-            self._reconnect()
-        try:
-            reading = self._read()
-        except RuntimeError as err:  # the connection to the robot broke: report it with the last pose
-            now = time.monotonic()
-            if self._lost_since is None:
-                self._lost_since, self._retry_at = now, now + self.RETRY_S
-            self._error = self._error or f"the Panda stopped answering: {flat_message(err)}"
-            if now - self._lost_since > self.gone_after_s or self._last is None:
-                raise DeviceError(
-                    f"the Panda at {self.ip} has not answered for {now - self._lost_since:.1f} s "
-                    f"({flat_message(err)}); it is gone"
-                ) from err
-            last = self._last
-            return ArmReading(
-                last.T_base_wrist, last.q, last.dq, last.external_wrench, False, self._error, time.time_ns()
-            )
-        self._lost_since = None
-        return reading
-
-    def _reconnect(self) -> None:
-        """Replace a dead connection (libfranka's Robot is unusable after a network error), at most every
-        ``RETRY_S``, never during a motion. The error stays reported until :meth:`recover`."""
-        self._retry_at = time.monotonic() + self.RETRY_S
-        with self._sdk_lock:
-            self._panda = None  # release it first: the robot serves one FCI client
-            with contextlib.suppress(DeviceError):
-                self._panda = self._open()
-
-    # --- motion ---------------------------------------------------------------------------------------------
-    def move_to(
+    def _plan(
         self,
+        start: ArmReading,
         T_target: np.ndarray,
         max_speed: float,
         max_angular_speed: float,
-        abort: threading.Event,
         timeout_s: float,
-    ) -> MotionResult:
-        self.require_connected()
-        if not self._motion_lock.acquire(blocking=False):
-            return MotionResult("error", self.read_state(), "another motion is running")
-        try:
-            start = self.read_state()
-            if start.error:
-                return MotionResult("error", start, f"arm is in error ({start.error}); recover first")
-            path = StraightLinePath(start.T_base_wrist, T_target, max_speed, max_angular_speed)
-            if path.duration > timeout_s:
-                return MotionResult(
-                    "timeout",
-                    start,
-                    f"the motion needs {path.duration:.2f} s at the given speeds, timeout is {timeout_s:g} s",
-                )
-            self._stop.clear()
-            self._idle.clear()
-            self._moving = True
-            try:
-                return self._run_motion(path, T_target, abort, timeout_s)
-            finally:
-                self._moving = False
-                self._idle.set()
-        finally:
-            self._motion_lock.release()
+    ) -> tuple[StraightLinePath, str]:
+        path = StraightLinePath(start.T_base_wrist, T_target, max_speed, max_angular_speed)
+        if path.duration > timeout_s:
+            return (
+                path,
+                f"the motion needs {path.duration:.2f} s at the given speeds, timeout is {timeout_s:g} s",
+            )
+        return path, ""
 
     def _run_motion(
         self, path: StraightLinePath, T_target: np.ndarray, abort: threading.Event, timeout_s: float
@@ -381,10 +261,10 @@ class PandaBackend(ArmBackend):
             impedance=self.impedance, damping_ratio=1.0, nullspace_stiffness=0.5, filter_coeff=1.0
         )
         try:
-            with self._sdk_lock:
+            with self._lock:
                 self._drain_loop_error()
-                self._panda.start_controller(ctrl)
-                q_rest = np.asarray(self._panda.get_state().q, dtype=float)
+                self._robot.start_controller(ctrl)
+                q_rest = np.asarray(self._robot.get_state().q, dtype=float)
         except RuntimeError as err:
             self._error = flat_message(err)
             return MotionResult("error", self.read_state(), f"the Panda refused the motion: {self._error}")
@@ -398,8 +278,8 @@ class PandaBackend(ArmBackend):
             last = now
             T_ref = path.at(t_path)
             try:
-                with self._sdk_lock:
-                    self._panda.raise_error()
+                with self._lock:
+                    self._robot.raise_error()
                     ctrl.set_control(T_ref[:3, 3], matrix_to_quaternion(T_ref[:3, :3]), q_rest)
             except RuntimeError as err:  # the control loop ended with a libfranka error (reflex, user stop)
                 self._error = flat_message(err)
@@ -441,51 +321,42 @@ class PandaBackend(ArmBackend):
         """Stop where the arm is: target the measured pose, then end the controller."""
         T = reading.T_base_wrist
         try:
-            with self._sdk_lock:
+            with self._lock:
                 ctrl.set_control(T[:3, 3], matrix_to_quaternion(T[:3, :3]), q_rest)
         except RuntimeError:
             pass  # the loop already ended; _finish reports nothing more either
         self._finish()
 
     def _finish(self) -> None:
-        with self._sdk_lock:
+        with self._lock:
             try:
-                self._panda.stop_controller()
+                self._robot.stop_controller()
             except RuntimeError as err:
                 self._error = self._error or f"stopping the controller failed: {err}"
 
     def _drain_loop_error(self) -> None:
         """Drop a control-loop error panda-py still holds: it was reported with the motion it ended."""
         with contextlib.suppress(RuntimeError):
-            self._panda.raise_error()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if not self._idle.wait(2.0):
-            raise DeviceError("the Panda's motion did not stop within 2 s")
+            self._robot.raise_error()
 
     def recover(self) -> None:
         self.require_connected()
         self.stop()
-        with self._sdk_lock:
+        with self._lock:
             try:
-                if self._panda is None:
+                if self._robot is None:
                     raise DeviceError("no connection")
-                self._panda.get_state()
+                self._robot.get_state()
             except RuntimeError:  # the connection died (libfranka network error): connect anew
-                self._panda = None  # release the dead one first: the robot takes one FCI client
-                self._panda = self._open()
+                self._robot = None  # release the dead one first: the robot takes one FCI client
+                self._robot = self._open_robot()
             try:
                 self._drain_loop_error()
-                self._panda.stop_controller()
-                self._panda.recover()
+                self._robot.stop_controller()
+                self._robot.recover()
             except RuntimeError as err:
                 raise DeviceError(f"error recovery failed: {flat_message(err)}") from err
-        self._error = ""
-        self._lost_since = None
-        reading = self._read()
-        if reading.error:
-            raise DeviceError(f"error recovery did not clear the error: {reading.error}")
+        self._recovered()
 
 
 __all__ = [

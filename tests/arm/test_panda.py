@@ -317,7 +317,8 @@ def test_error_mid_motion_stops_reports_and_recovers(panda) -> None:
     assert result.outcome == "error"
     assert result.message.startswith('libfranka: Move command aborted: motion aborted by reflex! ["communic')
     stopped_at = result.reading.T_base_wrist
-    assert 0.005 < stopped_at[1, 3] - T0[1, 3] < 0.045
+    # moved, but not all the way (~18 mm at 0.8 s; a starved control loop slows the reference: 4 mm seen)
+    assert 0.001 < stopped_at[1, 3] - T0[1, 3] < 0.045
     reading = backend.read_state()
     assert "communication_constraints_violation" in reading.error and not reading.moving
     np.testing.assert_allclose(reading.T_base_wrist, stopped_at, atol=1e-6)  # it stays where it stopped
