@@ -15,7 +15,9 @@ derivative):
   particles, hand-written ReLU SDF gradients, bf16 products where native), in ``float32`` and in the
   default ``auto`` dtype; also without the normal term. With ``--threads`` > 1 the engine splits the
   particle chunks over the threads (``RefineEngine.split_particles``, the default); ``intra-op threads``
-  is the same engine with every product spread over the threads instead.
+  is the same engine with every product spread over the threads instead; ``PyTorch ops for the fused
+  kernels`` is the engine without :mod:`virdo.native`'s kernels (``RefineConfig(fused_kernels=False)``;
+  listed where they were built).
 - ``filter step``: a whole :meth:`ParticleFilter.estimate` + :meth:`ParticleFilter.predict` (Refine plus
   weights, resampling, propagation); its breakdown is its engine's (``other`` also holds the filter's own
   work outside Refine).
@@ -189,6 +191,10 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
             intra = RefineEngine(model, alpha, nominal, replace(rcfg, dtype=auto), rng)
             intra.split_particles = False
             variants[f"engine {auto}, intra-op threads"] = intra
+        if device.type == "cpu":
+            plain = RefineEngine(model, alpha, nominal, replace(rcfg, dtype=auto, fused_kernels=False), rng)
+            if plain.obj.kernels is None and variants[f"engine {auto}"].obj.kernels is not None:
+                variants[f"engine {auto}, PyTorch ops for the fused kernels"] = plain
         variants[f"engine {auto}, no normal term"] = RefineEngine(
             model, alpha, nominal, replace(rcfg, dtype=auto, normal_term=False), rng
         )
