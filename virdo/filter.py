@@ -758,7 +758,7 @@ _MALLOC_TUNED = False
 #: glibc ``mallopt`` parameters and the values :func:`_keep_freed_memory` sets (bytes)
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
 _MMAP_THRESHOLD = 32 << 20  # glibc's own upper limit for the dynamic threshold (64-bit)
-_TRIM_THRESHOLD = 256 << 20
+_TRIM_THRESHOLD = 1 << 30
 
 
 def _keep_freed_memory() -> None:
@@ -769,11 +769,13 @@ def _keep_freed_memory() -> None:
     With glibc's defaults blocks of that size are ``mmap``-ed or trimmed back to the OS when freed, so
     the next pass takes a page fault per 4 KB page it touches (measured: ~45k faults per filter step with
     one thread, ~160k with the particles split over two threads, whose arenas shrink and grow too).
-    ``M_MMAP_THRESHOLD`` = 32 MB (serve those blocks from the heap) and ``M_TRIM_THRESHOLD`` = 256 MB
-    (keep up to that much free memory at a heap's top) remove them, and ``M_ARENA_MAX`` = 1 keeps the
+    ``M_MMAP_THRESHOLD`` = 32 MB (serve those blocks from the heap) and ``M_TRIM_THRESHOLD`` = 1 GB
+    (keep up to that much free memory at a heap's top: one paper-size step frees ~160 MB at once, a float32
+    one more, and 256 MB still let a process alternating between engines re-fault ~40k pages a step) remove
+    them, and ``M_ARENA_MAX`` = 1 keeps the
     chunk threads' blocks in the main heap too: a thread's own arena grows in heaps of at most 64 MB that
     are unmapped again when emptied (~30k faults per step with 20-particle passes). The cost is memory the
-    process keeps after a Refine (bounded by the peak of one epoch's tensors, ~100 MB at the paper's sizes)
+    process keeps after a Refine (bounded by the peak of one epoch's tensors, ~160 MB at the paper's sizes)
     and one allocator lock for all threads (the passes allocate a few hundred blocks each).
     """
     global _MALLOC_TUNED
