@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +30,20 @@ def minimal_raw_config(name: str = "test") -> dict:
             "max_angular_speed_rad_s": 1.0,
         },
     }
+
+
+def frozen_tiny_model(**overrides: int) -> Any:
+    """A ``tiny``-preset :class:`virdo.model.Virdo` after ``torch.manual_seed(0)``, in eval mode, parameters
+    frozen (what a filter sees); ``overrides`` go to ``VirdoConfig.preset``."""
+    import torch
+
+    from virdo.model import Virdo, VirdoConfig
+
+    torch.manual_seed(0)
+    model = Virdo(VirdoConfig.preset("tiny", **overrides)).eval()
+    for q in model.parameters():
+        q.requires_grad_(False)
+    return model
 
 
 def box_cloud(rng: np.random.Generator, n: int, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

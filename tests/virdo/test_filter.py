@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from protocols.base import apply_action as protocol_apply_action
+from tests.support import frozen_tiny_model
 from virdo import losses as virdo_losses
 from virdo.data import NominalSampler, synthetic_training_data
 from virdo.filter import (
@@ -150,11 +151,8 @@ def _autograd_reference(model: Virdo, alpha: torch.Tensor, c: torch.Tensor, f, p
 def test_engine_sdf_and_gradients_match_autograd_double_backward(dtype: str) -> None:
     if dtype == "bfloat16" and not _native_bf16(torch.device("cpu")):
         pytest.skip("no native bfloat16 on this CPU")
-    torch.manual_seed(0)
-    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
-    model = Virdo(cfg).eval()
-    for q in model.parameters():
-        q.requires_grad_(False)
+    model = frozen_tiny_model(num_objects=2, num_contact_latents=3)
+    cfg = model.cfg
     alpha = model.object_code(1)
     n, npts = 4, 50
     pts = torch.rand(npts, 3) * 1.6 - 0.8
@@ -222,11 +220,8 @@ def test_packed_linear_is_linear(dtype: torch.dtype) -> None:
 def test_sdf_backward_into_buffers_matches_autograd() -> None:
     """The chunk passes' direct backward (weight gradients written into slices of the epoch's buffers) equals
     autograd through the SDF function, in both dtypes."""
-    torch.manual_seed(0)
-    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
-    model = Virdo(cfg).eval()
-    for q in model.parameters():
-        q.requires_grad_(False)
+    model = frozen_tiny_model(num_objects=2, num_contact_latents=3)
+    cfg = model.cfg
     n, npts = 5, 40
     pts = torch.rand(npts, 3) * 1.6 - 0.8
     f, p = torch.randn(6), torch.tensor([0.4, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0])
@@ -255,11 +250,8 @@ def test_refine_split_over_threads_matches_one_thread(dtype: str, data) -> None:
     caller's thread count is left as it was."""
     if dtype == "bfloat16" and not _native_bf16(torch.device("cpu")):
         pytest.skip("no native bfloat16 on this CPU")
-    torch.manual_seed(0)
-    cfg = VirdoConfig.preset("tiny", num_objects=2, num_contact_latents=3)
-    model = Virdo(cfg).eval()
-    for q in model.parameters():
-        q.requires_grad_(False)
+    model = frozen_tiny_model(num_objects=2, num_contact_latents=3)
+    cfg = model.cfg
     step = data.test_trajectories[0].steps[1]
     obj = data.objects[step.object_index]
     c0 = torch.from_numpy(np.random.default_rng(0).normal(0, 0.05, (7, cfg.contact_dim)).astype(np.float32))

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from tests.support import frozen_tiny_model
 from virdo import native
 from virdo.filter import RefineConfig, RefineEngine, _mask_, _native_bf16
-from virdo.model import Virdo, VirdoConfig
 
 needs_cc = pytest.mark.skipif(native._compiler() is None, reason="no C compiler on this machine")
 
@@ -138,11 +138,8 @@ def test_refine_with_and_without_fused_kernels_agree(kern: native.NativeKernels)
     float32 path never uses them."""
     if not _native_bf16(torch.device("cpu")):
         pytest.skip("no native bfloat16 on this CPU")
-    torch.manual_seed(0)
-    cfg = VirdoConfig.preset("tiny", num_objects=1, num_contact_latents=2)
-    model = Virdo(cfg).eval()
-    for q in model.parameters():
-        q.requires_grad_(False)
+    model = frozen_tiny_model(num_objects=1, num_contact_latents=2)
+    cfg = model.cfg
     rng = np.random.default_rng(0)
     cloud = rng.normal(0, 0.3, (300, 3)).astype(np.float32)
     normals = cloud / np.linalg.norm(cloud, axis=1, keepdims=True)
