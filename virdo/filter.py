@@ -380,25 +380,26 @@ def _hi_lo(t: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor | None]:
     return hi, (t.float() - hi.float()).to(dtype)
 
 
-def _first_layer_operands(
-    x: Tensor, w: Tensor, b: Tensor, dtype: torch.dtype, dim_x: int, dim_w: int
-) -> tuple[Tensor, Tensor]:
-    """Operands of ``x . w + b`` over the 3 coordinates with ~float32 accuracy in one ``dtype`` product:
-    ``[x_hi, x_lo, x_hi, 1, 1] . [w_hi, w_hi, w_lo, b_hi, b_lo]`` (the ``x_lo w_lo`` term is below float32
-    rounding); float32: ``[x, 1] . [w, b]``. The bias rides in the product (no separate broadcast pass, and
-    its gradient comes out of the weight-gradient product: :func:`_split_first_layer_grad`).
-    ``b`` has ``w``'s shape without the ``dim_w`` axis."""
+def _first_layer_input(x: Tensor, dtype: torch.dtype, dim_x: int) -> Tensor:
+    """The ``x`` operand of ``x . w + b`` over the 3 coordinates with ~float32 accuracy in one ``dtype``
+    product: ``[x_hi, x_lo, x_hi, 1, 1]`` against :func:`_first_layer_weights`' ``[w_hi, w_hi, w_lo, b_hi,
+    b_lo]`` (the ``x_lo w_lo`` term is below float32 rounding); float32: ``[x, 1] . [w, b]``. The bias rides
+    in the product (no separate broadcast pass, and its gradient comes out of the weight-gradient product:
+    :func:`_split_first_layer_grad`)."""
     xh, xl = _hi_lo(x, dtype)
+    one = torch.ones_like(xh.narrow(dim_x, 0, 1))
+    return torch.cat([xh, one] if xl is None else [xh, xl, xh, one, one], dim=dim_x)
+
+
+def _first_layer_weights(w: Tensor, b: Tensor, dtype: torch.dtype, dim_w: int) -> Tensor:
+    """The ``[w, b]`` operand for :func:`_first_layer_input`; ``b`` has ``w``'s shape without ``dim_w``."""
     wh, wl = _hi_lo(w, dtype)
     bh, bl = _hi_lo(b.unsqueeze(dim_w), dtype)
-    one = torch.ones_like(xh.narrow(dim_x, 0, 1))
-    if xl is None or wl is None or bl is None:
-        return torch.cat([xh, one], dim=dim_x), torch.cat([wh, bh], dim=dim_w)
-    return torch.cat([xh, xl, xh, one, one], dim=dim_x), torch.cat([wh, wh, wl, bh, bl], dim=dim_w)
+    return torch.cat([wh, bh] if wl is None or bl is None else [wh, wh, wl, bh, bl], dim=dim_w)
 
 
 def _split_first_layer_grad(g: Tensor) -> tuple[Tensor, Tensor]:
-    """The gradient ``(..., 4 | 11)`` for :func:`_first_layer_operands`' operand -> ``dW (..., 3), db``."""
+    """The gradient ``(..., 4 | 11)`` for :func:`_first_layer_weights`' operand -> ``dW (..., 3), db``."""
     if g.shape[-1] == 4:
         return g[..., :3], g[..., 3]
     return g[..., :3] + g[..., 3:6] + g[..., 6:9], g[..., 9]
@@ -434,8 +435,9 @@ class _ObjectNet:
         ws = [params[f"layers.{i}.weight"][0].detach().float() for i in range(n_layers)]
         bs = [params[f"layers.{i}.bias"][0].detach().float() for i in range(n_layers)]
         w0 = ws[0]  # (H0, 3)
-        _, first = _first_layer_operands(torch.zeros(1, 3), w0, bs[0], dtype, 1, 1)  # (H0, 4 | 11)
-        self.first_t = first.t().contiguous()  # (4 | 11, H0) for [x, 1] @ [W, b]^T
+        self.first_t = (
+            _first_layer_weights(w0, bs[0], dtype, 1).t().contiguous()
+        )  # (4|11, H0): [x, 1] @ [W, b]^T
         #: fused kernels for D's products with this net (bf16 on CPU; :func:`_sdf_forward`)
         self.kernels = kern if dtype == torch.bfloat16 else None
         self.hidden = [ws[i].contiguous().to(dtype) for i in range(1, n_layers - 1)]  # (out, in)
@@ -447,16 +449,9 @@ class _ObjectNet:
         gh, gl = _hi_lo(w0, dtype)
         self.first_grad = gh.contiguous() if gl is None else torch.cat([gh, gl], dim=1).contiguous()
 
-    def _inputs(self, xp: Tensor) -> Tensor:
-        one = torch.ones(xp.shape[0], 1, dtype=self.dtype, device=xp.device)
-        if self.dtype == torch.float32:
-            return torch.cat([xp, one], dim=1)
-        hi = xp.to(self.dtype)
-        return torch.cat([hi, (xp - hi.float()).to(self.dtype), hi, one, one], dim=1)
-
     def forward_and_gradient(self, xp: Tensor) -> tuple[Tensor, Tensor]:
         """``xp (P, 3)`` float32 -> ``O(xp) (P,)`` and ``grad_x O (P, 3)``, float32 (exact for ReLU)."""
-        h = _relu_(torch.mm(self._inputs(xp), self.first_t))
+        h = _relu_(torch.mm(_first_layer_input(xp, self.dtype, 1), self.first_t))
         hs = [h]
         for layer in self.hidden_fw:
             h = layer(h, relu=True)
@@ -476,8 +471,8 @@ class _SdfTape:
     """What :func:`_sdf_forward` keeps for :func:`_sdf_backward` (compute dtype unless noted): ``xt`` the
     first layer's operand ``(1, 4 | 11, N)``, ``vt = grad O(x')`` ``(n, 3, N)`` float32, D's weights
     ``ws[i] (n, out, in)`` and contiguous transposes ``wts[i] = W_i^T`` (``i >= 1``), the activations
-    ``hs[i] = h_i`` and ``us[i] = u~_i`` of ``J_D^T v`` (feature-major); with the fused kernels, float32
-    ``W_0`` and ``W_{L-1}^T`` ``(n, width, 3)`` for theirs."""
+    ``hs[i] = h_i`` and ``us[i] = u~_i`` of ``J_D^T v`` (feature-major). With the fused kernels ``ws[0]``
+    and ``wts[L-1]`` (their operands, ``(n, width, 3)``) are float32."""
 
     dtype: torch.dtype
     need_grad_x: bool
@@ -488,8 +483,6 @@ class _SdfTape:
     hs: list[Tensor]
     us: list[Tensor]
     kernels: NativeKernels | None = None
-    w0_f32: Tensor | None = None
-    w_last_t_f32: Tensor | None = None
 
 
 def _sdf_forward(
@@ -523,14 +516,13 @@ def _sdf_forward(
     ws = [w.to(dt) for w in raw]
     bs = list(wb[1::2])
     n, npts = ws[0].shape[0], x.shape[0]
-    xt, w0 = _first_layer_operands(x.t()[None], raw[0], bs[0], dt, 1, 2)  # (1, 4|11, N), (n, H0, 4|11)
+    xt = _first_layer_input(x.t()[None], dt, 1)  # (1, 4|11, N); also W_0's gradient product
     hs: list[Tensor] = []  # D's hidden activations h_0 .. h_{L-2}, (n, width, N)
-    w0_f32 = w_last_t_f32 = None
     if kern is not None:
-        w0_f32 = raw[0].float().contiguous()
-        w_last_t_f32 = raw[last].float().transpose(1, 2).contiguous()
-        h = kern.small_k(w0_f32, x.t().contiguous()[None], bias=bs[0].float().contiguous(), relu=True)
+        ws[0] = raw[0].float().contiguous()  # the kernels' operand
+        h = kern.small_k(ws[0], x.t().contiguous()[None], bias=bs[0].float().contiguous(), relu=True)
     else:
+        w0 = _first_layer_weights(raw[0], bs[0], dt, 2)  # (n, H0, 4|11)
         h = _relu_(torch.bmm(w0, xt.expand(n, -1, -1)))
     hs.append(h)
     for i in range(1, last):
@@ -546,13 +538,14 @@ def _sdf_forward(
     vt = v.reshape(n, npts, 3).transpose(1, 2)  # (n, 3, N)
     us: list[Tensor] = []  # u~_{L-1} .. u~_0 of J_D^T v, feature-major
     # W_i^T as contiguous copies, made once for the J_D^T v chain here and (A) in the backward (K = 3
-    # products are ~2x slower on a transposed view); wts[0] unused
-    wts = [torch.empty(0)] + [w.transpose(1, 2).contiguous() for w in ws[1:]]
+    # products are ~2x slower on a transposed view); wts[0] unused, wts[L-1] the kernels' float32 operand
+    last_w = raw[last].float() if kern is not None else ws[last]
+    wts = [torch.empty(0)] + [w.transpose(1, 2).contiguous() for w in [*ws[1:last], last_w]]
     if need_grad_x:
         u = vt.to(dt)
         us.append(u)  # u~_{L-1} = v (the output layer is linear: no mask)
-        if kern is not None and w_last_t_f32 is not None:
-            u = kern.small_k(w_last_t_f32, vt.contiguous(), mask=hs[last - 1])
+        if kern is not None:
+            u = kern.small_k(wts[last], vt.contiguous(), mask=hs[last - 1])
         else:
             u = _mask_(torch.bmm(wts[last], u), hs[last - 1])
         for i in range(last - 1, 0, -1):  # u = u~_i
@@ -569,7 +562,7 @@ def _sdf_forward(
     else:
         g = torch.zeros(n, npts, 3, device=x.device)
     us.reverse()  # us[i] = u~_i
-    tape = _SdfTape(dt, need_grad_x, xt, vt, ws, wts, hs, us, kern, w0_f32, w_last_t_f32)
+    tape = _SdfTape(dt, need_grad_x, xt, vt, ws, wts, hs, us, kern)
     return s, dx.contiguous(), g, tape
 
 
@@ -610,8 +603,8 @@ def _sdf_backward(
         else:
             gw[i] = torch.bmm(d_a, hs[i - 1].transpose(1, 2))
         gb[i] = d_a.sum(dim=2)
-        if i == last and kern is not None and tape.w_last_t_f32 is not None:
-            d_a = kern.small_k(tape.w_last_t_f32, delta.contiguous(), mask=hs[i - 1])
+        if i == last and kern is not None:
+            d_a = kern.small_k(wts[i], delta.contiguous(), mask=hs[i - 1])
         else:
             d_a = _mask_(torch.bmm(wts[i], d_a), hs[i - 1])
     # (B): dL/dg through y_i = W_i^T u~_i (u~_i = m_i u_i for i < L-1), g = v + y_0
@@ -622,8 +615,8 @@ def _sdf_backward(
             gw[i].baddbmm_(us[i].to(gw[i].dtype), d_y.transpose(1, 2).to(gw[i].dtype))
             if i == last:
                 break
-            if i == 0 and kern is not None and tape.w0_f32 is not None:
-                d_y = kern.small_k(tape.w0_f32, grad_g.transpose(1, 2).contiguous(), mask=hs[0])
+            if i == 0 and kern is not None:
+                d_y = kern.small_k(ws[0], grad_g.transpose(1, 2).contiguous(), mask=hs[0])
             else:
                 d_y = _mask_(torch.bmm(ws[i], d_y), hs[i])
     grads = [t for i in range(n_layers) for t in (gw[i], gb[i])]
