@@ -53,6 +53,11 @@ objects:
   spatula_4: {kind: spatula, split: train, sim_model: spatula_4}
   spatula_5: {kind: spatula, split: test, sim_model: spatula_5}
   spatula_6: {kind: spatula, split: test, sim_model: spatula_6}
+  # the flexible family (bend by centimetres at 10 N): bench/fidelity.py and make demo use them
+  spatula_7: {kind: spatula, split: train, sim_model: spatula_7}
+  spatula_8: {kind: spatula, split: train, sim_model: spatula_8}
+  spatula_9: {kind: spatula, split: test, sim_model: spatula_9}
+  spatula_10: {kind: spatula, split: test, sim_model: spatula_10}
   bike_chain: {kind: chain, split: train, sim_model: bike_chain}
 
 safety:

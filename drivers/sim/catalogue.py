@@ -1,15 +1,35 @@
 """The catalogue of simulated spatulas: geometry, material and grasp of each tool.
 
-Six tools, as in the paper's spatula dataset (4 for training, 2 held out), chosen to span the behaviours its
-appendix describes ("Differences in Physical Properties of Spatulas"): under the same 6 N press
+Ten tools. The first six span the behaviours the paper's appendix describes ("Differences in Physical
+Properties of Spatulas"); under the same 6 N press
 
 - ``spatula_1`` (beech wood) barely deforms,
 - ``spatula_3`` (thin stainless steel fish slice) bends by centimetres,
 - ``spatula_6`` (held out) has the geometry of ``spatula_4`` (within a few per cent) but the stiffness of
   ``spatula_2``: the same outline in a softer material,
 
-and the others lie in between. ``rig sim inspect`` (``drivers.sim.inspect``) plots the force-deflection
-curve of each tool; the numbers below are typical of kitchen utensils of these materials.
+and the others lie in between. The last four are the *flexible family*: silicone and polypropylene tools
+whose blades (1.6-3.2 mm thick, so a scanner and a signed-distance field resolve them) bend by 8-14 mm at
+5 N and 22-25 mm at 10 N, like the visibly bending kitchen spatulas of the paper's dataset: ``spatula_7`` and
+``spatula_8`` train, ``spatula_9`` and ``spatula_10`` are held out. Deflection at 10 N (``rig sim inspect``):
+
+========== ===== ======== ================
+tool       split material 10 N deflection
+========== ===== ======== ================
+spatula_1  train wood     0.16 mm
+spatula_2  train nylon    3.8 mm
+spatula_3  train steel    33.7 mm (0.5 mm blade)
+spatula_4  train GF nylon 1.1 mm
+spatula_5  test  bamboo   0.75 mm
+spatula_6  test  nylon    3.7 mm
+spatula_7  train silicone 25.0 mm
+spatula_8  train PP       22.0 mm
+spatula_9  test  silicone 21.7 mm
+spatula_10 test  PP       22.7 mm
+========== ===== ======== ================
+
+``rig sim inspect`` (``drivers.sim.inspect``) plots the force-deflection curve of each tool; the numbers are
+typical of kitchen utensils of these materials.
 
 **Stiffness is hidden from the learner.** ``youngs_modulus`` and ``poisson_ratio`` are read only by the
 simulator's mechanics (``drivers.sim.spatula``). Nothing that is published on the bus or written to a
@@ -366,11 +386,79 @@ def _catalogue() -> dict[str, SpatulaSpec]:
             blade_density=1140.0,
             friction=0.30,
         ),
+        SpatulaSpec(
+            id="spatula_7",
+            split="train",
+            description="silicone spatula, soft rounded blade over a thin nylon core: bends by centimetres",
+            material="silicone over a polyamide core (effective modulus of the laminate)",
+            handle_length=0.118,
+            handle_radius=0.0110,
+            handle_density=650.0,
+            blade_length=0.095,
+            outline=BladeOutline(root_width=0.048, tip_width=0.056, corner_radius=0.016),
+            thickness_root=0.0030,
+            thickness_tip=0.0020,
+            youngs_modulus=1.0e9,
+            poisson_ratio=0.45,
+            blade_density=1200.0,
+            friction=0.50,
+        ),
+        SpatulaSpec(
+            id="spatula_8",
+            split="train",
+            description="polypropylene turner with a wide, thin blade: bends by centimetres",
+            material="polypropylene",
+            handle_length=0.114,
+            handle_radius=0.0120,
+            handle_density=600.0,
+            blade_length=0.092,
+            outline=BladeOutline(root_width=0.058, tip_width=0.076, corner_radius=0.006),
+            thickness_root=0.0026,
+            thickness_tip=0.0016,
+            youngs_modulus=1.4e9,
+            poisson_ratio=0.42,
+            blade_density=905.0,
+            friction=0.35,
+        ),
+        SpatulaSpec(
+            id="spatula_9",
+            split="test",
+            description="narrow silicone spatula over a nylon core (held out): like spatula_7, narrower",
+            material="silicone over a polyamide core (effective modulus of the laminate)",
+            handle_length=0.120,
+            handle_radius=0.0105,
+            handle_density=650.0,
+            blade_length=0.090,
+            outline=BladeOutline(root_width=0.044, tip_width=0.050, corner_radius=0.012),
+            thickness_root=0.0032,
+            thickness_tip=0.0020,
+            youngs_modulus=0.9e9,
+            poisson_ratio=0.45,
+            blade_density=1200.0,
+            friction=0.50,
+        ),
+        SpatulaSpec(
+            id="spatula_10",
+            split="test",
+            description="polypropylene turner with a slanted edge (held out): like spatula_8, bevelled",
+            material="polypropylene",
+            handle_length=0.116,
+            handle_radius=0.0115,
+            handle_density=600.0,
+            blade_length=0.094,
+            outline=BladeOutline(root_width=0.054, tip_width=0.068, bevel_deg=15.0),
+            thickness_root=0.0028,
+            thickness_tip=0.0017,
+            youngs_modulus=1.3e9,
+            poisson_ratio=0.42,
+            blade_density=905.0,
+            friction=0.35,
+        ),
     ]
     return {s.id: s for s in specs}
 
 
-#: The simulated catalogue, by id. Train tools: spatula_1..4; held out: spatula_5, spatula_6.
+#: The simulated catalogue, by id. Train tools: spatula_1..4, 7, 8; held out: spatula_5, 6, 9, 10.
 SPATULAS: dict[str, SpatulaSpec] = _catalogue()
 
 

@@ -19,10 +19,10 @@ from drivers.sim.catalogue import (
 from rig.errors import RigError
 
 
-def test_six_tools_four_train_two_held_out():
-    assert object_ids("train") == ["spatula_1", "spatula_2", "spatula_3", "spatula_4"]
-    assert object_ids("test") == ["spatula_5", "spatula_6"]
-    assert object_ids() == [f"spatula_{i}" for i in range(1, 7)]
+def test_ten_tools_six_train_four_held_out():
+    assert object_ids("train") == [f"spatula_{i}" for i in (1, 2, 3, 4, 7, 8)]
+    assert object_ids("test") == [f"spatula_{i}" for i in (5, 6, 9, 10)]
+    assert object_ids() == [f"spatula_{i}" for i in range(1, 11)]
     for sid, spec in SPATULAS.items():
         assert spec.id == sid
 
@@ -70,9 +70,9 @@ def test_stiffness_is_hidden_from_public_view():
 
 def test_unknown_object_lists_valid_ids():
     with pytest.raises(UnknownObjectError) as exc:
-        get_object("spatula_9")
+        get_object("spatula_99")
     msg = str(exc.value)
-    assert "spatula_9" in msg and "spatula_1" in msg and "spatula_6" in msg
+    assert "spatula_99" in msg and "spatula_1" in msg and "spatula_6" in msg
     assert isinstance(exc.value, KeyError) and isinstance(exc.value, RigError)
     with pytest.raises(UnknownObjectError):
         get_object(None)  # type: ignore[arg-type]

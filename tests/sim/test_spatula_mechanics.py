@@ -124,7 +124,8 @@ def _sweep(world, R, depths, contact_xy=(0.5, 0.0)):
 @pytest.mark.parametrize("sid", list(SPATULAS))
 def test_force_grows_monotonically_and_blade_never_penetrates(sid):
     world = SpatulaWorld(sid)
-    depth_max = {"spatula_1": 3e-4, "spatula_3": 0.04}.get(sid, 4e-3)
+    flexible = {f"spatula_{i}": 0.02 for i in (7, 8, 9, 10)}  # bend by centimetres: press deeper
+    depth_max = {"spatula_1": 3e-4, "spatula_3": 0.04, **flexible}.get(sid, 4e-3)
     states = _sweep(world, press_orientation(), np.linspace(0.0, depth_max, 12))
     forces = np.array([s.total_normal_force for s in states])
     assert forces[0] < 1e-6 < forces[1]
@@ -187,6 +188,9 @@ def test_six_newton_press_matches_the_papers_appendix():
     assert d["spatula_6"] > 2 * d["spatula_4"]
     for sid, v in d.items():
         assert 0.05e-3 < v < 40e-3, sid
+    # the flexible family (bench/fidelity.py, make demo) visibly bends, as the paper's tools did
+    for sid in ("spatula_7", "spatula_8", "spatula_9", "spatula_10"):
+        assert 5e-3 < d[sid] < 25e-3, sid
 
 
 def test_force_deflection_curve_is_monotonic_in_mm_to_cm_range():
