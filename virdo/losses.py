@@ -86,10 +86,13 @@ __all__ = [
     "clamped_sdf_error",
     "code_regularizer",
     "dynamics_loss",
+    "geo_loss",
     "hyper_regularizer",
     "minimum_correction",
     "nominal_loss",
     "normal_alignment",
+    "validation_loss",
+    "window_terms",
     "wrench_prediction",
 ]
 
@@ -260,6 +263,38 @@ def _with_input_gradient(fn: Any, points: Tensor) -> tuple[Tensor, ...]:
     return (*out, g)
 
 
+def deformed_sdf_with_gradient(
+    model: Virdo,
+    points: Tensor,
+    alpha: Tensor,
+    z: Tensor,
+    object_params: HypoParams,
+    deform_params: HypoParams,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``SDF(x) = O(x + D(x))``, ``D(x)`` and ``grad_x SDF`` at ``points (B, N, 3)``, for a *frozen* O.
+
+    ``grad_x SDF = (I + J_D(x))^T grad O(x')`` with ``x' = x + D(x)``. O is a ReLU network, so ``grad O``
+    is piecewise constant in ``x'`` and its own derivative is zero almost everywhere: the normal term's
+    gradient reaches the trainable weights only through D's Jacobian. So ``grad O(x')`` is computed once
+    without a graph and ``J_D^T grad O`` as a vector-Jacobian product through D with one; the values and
+    the gradients are those of the full double backward through O (the same numbers up to rounding; tested)
+    at a fraction of its cost. Like :func:`_with_input_gradient`, the gradient keeps a graph only when the
+    caller records gradients.
+    """
+    record = torch.is_grad_enabled()
+    with torch.enable_grad():
+        x = points.detach().requires_grad_(True)
+        dx = model.deformation(x, alpha, z, deform_params)
+        xp = x + dx
+        s = model.object_sdf(xp, alpha, object_params)
+        (g_o,) = torch.autograd.grad(s.sum(), xp, retain_graph=True)
+        (jt,) = torch.autograd.grad(dx, x, grad_outputs=g_o, create_graph=record, retain_graph=record)
+        g = g_o + jt
+    if not record:
+        s, dx, g = s.detach(), dx.detach(), g.detach()
+    return s, dx, g
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Stage 1
 # ------------------------------------------------------------------------------------------------------------
@@ -335,19 +370,23 @@ def _repeat_params(params: HypoParams, t: int) -> HypoParams:
     return {k: v.repeat_interleave(t, dim=0) for k, v in params.items()}
 
 
-def dynamics_loss(
-    model: Virdo, batch: WindowBatch, weights: LossWeights, options: LossOptions
-) -> dict[str, Tensor]:
-    """L_tot on a stage-2 batch of horizon windows (Eq. 2-3, section 3.3).
+def window_terms(
+    model: Virdo,
+    batch: WindowBatch,
+    options: LossOptions,
+    contact: Tensor | None = None,
+) -> tuple[dict[str, Tensor], Tensor]:
+    """The unweighted per-step terms of L_tot on a batch of windows, before any reduction.
 
-    Terms (unweighted, summed over the horizon, mean over windows): ``min_correction``, ``correspondence``,
-    ``normal_aligning``, ``sdf_regression``, ``pred``, ``force_code``, ``contact``, ``deform_hyper``; plus
-    ``geo``, ``reg`` (their weighted sums) and ``total``.
+    Returns ``(terms, pred)``: ``terms`` maps ``min_correction``, ``correspondence``, ``normal_aligning``,
+    ``sdf_regression``, ``force_code``, ``contact``, ``deform_hyper`` to ``(B, T)`` tensors; ``pred`` is
+    the wrench prediction error ``(B, T)`` (zero where step t + 1 does not exist). ``contact`` ``(B, l_c)``
+    replaces the learned latents of the windows' first steps (validation and inference infer it instead).
     """
     red = options.point_reduction
     b, T = batch.wrench.shape[:2]
     alpha = model.object_codes(batch.object_index).detach()
-    c = model.contact_latents(batch.contact_index)
+    c = model.contact_latents(batch.contact_index) if contact is None else contact
     zs, cs, f_err = [], [], []
     for t in range(T):
         z = model.force_code(batch.wrench[:, t], c, batch.pose[:, t])
@@ -364,9 +403,7 @@ def dynamics_loss(
     def_params = model.deform_params(alpha_all, z_all)
 
     x_on = batch.on_points.reshape(b * T, -1, 3)
-    s_on, dx_on, g_on = _with_input_gradient(
-        lambda x: model.deformed_sdf(x, alpha_all, z_all, obj_params, def_params), x_on
-    )
+    s_on, dx_on, g_on = deformed_sdf_with_gradient(model, x_on, alpha_all, z_all, obj_params, def_params)
     x_off = batch.off_points.reshape(b * T, -1, 3)
     s_off, dx_off = model.deformed_sdf(x_off, alpha_all, z_all, obj_params, def_params)
     off_mask = batch.off_mask.reshape(b * T, -1)
@@ -386,15 +423,38 @@ def dynamics_loss(
         "contact": code_regularizer(c_all, options.regularizer) / _prior_scale(options),
         "deform_hyper": hyper_regularizer(def_params, options.regularizer),
     }
-    terms = {k: v.reshape(b, T).sum(dim=1).mean() for k, v in per_step.items()}
-    terms["pred"] = torch.stack(f_err, dim=1).sum(dim=1).mean()
+    return {k: v.reshape(b, T) for k, v in per_step.items()}, torch.stack(f_err, dim=1)
+
+
+def geo_loss(terms: dict[str, Tensor], weights: LossWeights) -> Tensor:
+    """L_geo (Eq. 3) from :func:`window_terms`' terms, elementwise (same shape as each term)."""
     w = weights
-    terms["geo"] = (
+    return (
         w.min_correction * terms["min_correction"]
         + w.correspondence * terms["correspondence"]
         + w.normal_aligning * terms["normal_aligning"]
         + w.sdf_regression * terms["sdf_regression"]
     )
+
+
+def dynamics_loss(
+    model: Virdo,
+    batch: WindowBatch,
+    weights: LossWeights,
+    options: LossOptions,
+    contact: Tensor | None = None,
+) -> dict[str, Tensor]:
+    """L_tot on a stage-2 batch of horizon windows (Eq. 2-3, section 3.3).
+
+    Terms (unweighted, summed over the horizon, mean over windows): ``min_correction``, ``correspondence``,
+    ``normal_aligning``, ``sdf_regression``, ``pred``, ``force_code``, ``contact``, ``deform_hyper``; plus
+    ``geo``, ``reg`` (their weighted sums) and ``total``. ``contact``: see :func:`window_terms`.
+    """
+    per_step, f_err = window_terms(model, batch, options, contact)
+    terms = {k: v.sum(dim=1).mean() for k, v in per_step.items()}
+    terms["pred"] = f_err.sum(dim=1).mean()
+    w = weights
+    terms["geo"] = geo_loss(terms, w)
     terms["reg"] = (
         w.force_code * terms["force_code"]
         + w.contact * terms["contact"]
@@ -402,3 +462,65 @@ def dynamics_loss(
     )
     terms["total"] = terms["geo"] + w.pred * terms["pred"] + w.reg * terms["reg"]
     return terms
+
+
+def validation_loss(
+    model: Virdo,
+    batch: WindowBatch,
+    weights: LossWeights,
+    options: LossOptions,
+    *,
+    code_steps: int = 20,
+    code_lr: float = 0.01,
+    code_init: Tensor | None = None,
+) -> dict[str, Tensor]:
+    """How well the model estimates and predicts windows it was not trained on (stage-2 validation).
+
+    Windows of held-out trajectories have no learned contact latent, so ``c_{t0}`` is inferred as the
+    particle filter's Refine does, but for one candidate per window: ``code_steps`` Adam steps of size
+    ``code_lr`` on L_geo of the window's first step (the measured cloud, wrench and pose), from
+    ``code_init`` (``(B, l_c)``; default the prior mean 0), the networks frozen. Then the window is
+    rolled out as in training (``c_hat`` from A for later steps). A model without a contact latent
+    (w/o c_t) needs no inference.
+
+    Returns per-window means (scalars): ``est_geo`` (L_geo of the first step, after inference),
+    ``pred_geo`` (L_geo of the later steps, predicted from the inferred state and the actions; mean over
+    steps), ``pred_wrench`` (||f_hat_{t+1} - f_{t+1}|| over the steps that have a next step, N and N*m),
+    and ``total = pred_geo + lambda_3 * pred_wrench``: the prediction terms that validation watches.
+    """
+    b, T = batch.wrench.shape[:2]
+    lc = model.cfg.contact_dim
+    params = list(model.parameters())
+    req = [p.requires_grad for p in params]
+    try:
+        for p in params:
+            p.requires_grad_(False)
+        c = None
+        if lc > 0:
+            first = batch.first_steps(1)
+            c = (
+                torch.zeros(b, lc, device=batch.wrench.device)
+                if code_init is None
+                else code_init.detach().clone()
+            ).requires_grad_(True)
+            opt = torch.optim.Adam([c], lr=code_lr)
+            for _ in range(code_steps):
+                with torch.enable_grad():
+                    terms, _ = window_terms(model, first, options, contact=c)
+                    loss = geo_loss(terms, weights).sum()
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                opt.step()
+            c = c.detach()
+        with torch.no_grad():
+            terms, f_err = window_terms(model, batch, options, contact=c)
+            geo = geo_loss(terms, weights)  # (B, T)
+    finally:
+        for p, r in zip(params, req, strict=True):
+            p.requires_grad_(r)
+    out = {"est_geo": geo[:, 0].mean()}
+    out["pred_geo"] = geo[:, 1:].mean() if T > 1 else geo.new_zeros(())
+    n_pred = batch.pred_mask.sum().clamp_min(1.0)
+    out["pred_wrench"] = f_err.sum() / n_pred
+    out["total"] = out["pred_geo"] + weights.pred * out["pred_wrench"]
+    return out
