@@ -158,7 +158,8 @@ def train_cmd(
     preset: Annotated[
         str,
         typer.Option(
-            help="paper (the paper's sizes and schedule), tiny, or auto: paper on CUDA, tiny on CPU."
+            help="paper (the paper's sizes and schedule), cpu (converges on a 2-core CPU within its budget), "
+            "tiny (tests), or auto: paper on CUDA, cpu otherwise."
         ),
     ] = "auto",
     config: Annotated[
@@ -185,12 +186,12 @@ def train_cmd(
 
     from virdo.dataset import build_training_data, write_split
     from virdo.evaluate import ABLATION_DIR
-    from virdo.train import PRESETS, TrainConfig, train
+    from virdo.train import PRESETS, TrainConfig, describe_stage, train
 
     if preset == "auto":
-        preset = "paper" if device.startswith("cuda") else "tiny"
+        preset = "paper" if device.startswith("cuda") else "cpu"
         typer.echo(
-            f"train: preset {preset} (auto: paper on CUDA, tiny on CPU; --preset paper to force)", err=True
+            f"train: preset {preset} (auto: paper on CUDA, cpu otherwise; --preset paper to force)", err=True
         )
     if preset not in PRESETS:
         raise RigError(f"--preset {preset!r}: choose one of {', '.join(sorted(PRESETS))} or auto")
@@ -214,13 +215,21 @@ def train_cmd(
         f"train: done, {result.global_step} steps; run folder {result.run_dir} "
         f"(checkpoint, metrics.jsonl, loss_curves.png)"
     )
+    for stage, track in sorted(result.stages.items()):
+        typer.echo(f"train: stage {stage} {describe_stage(track)}")
     ablation_dir = Path(run_dir) / ABLATION_DIR
     if with_ablation or (resume is not None and (ablation_dir / "checkpoint.pt").is_file()):
-        typer.echo("train: the w/o-c_t ablation (contact_dim 0), same data and schedule", err=True)
-        abl_cfg = cfg.with_overrides({"model": {"contact_dim": 0}})
+        typer.echo(
+            "train: the w/o-c_t ablation (contact_dim 0), same data and schedule, "
+            "on this run's object module",
+            err=True,
+        )
+        abl_cfg = cfg.with_overrides({"model": {"contact_dim": 0}, "object_module_from": str(run_dir)})
         again = resume is not None and (ablation_dir / "checkpoint.pt").is_file()
         res = train(dataset, abl_cfg, ablation_dir, device, resume=again, normalization=normalization)
         typer.echo(f"train: ablation done, {res.global_step} steps; run folder {res.run_dir}")
+        for stage, track in sorted(res.stages.items()):
+            typer.echo(f"train: ablation stage {stage} {describe_stage(track)}")
 
 
 @app.command("eval")

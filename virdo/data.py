@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -225,11 +225,14 @@ class TrajectoryData:
 
 @dataclass
 class TrainingData:
-    """Everything training needs: nominal shapes and train/test trajectories (held-out objects excluded)."""
+    """Everything training needs: nominal shapes and train/validation/test trajectories (held-out objects
+    excluded). Validation trajectories are trajectories of the training objects that training never fits
+    (no contact latents): it watches their prediction losses to decide when a stage has converged."""
 
     objects: list[ObjectData]
     train_trajectories: list[TrajectoryData]
     test_trajectories: list[TrajectoryData]
+    validation_trajectories: list[TrajectoryData] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not self.objects:
@@ -239,7 +242,11 @@ class TrainingData:
             raise DataError(f"object ids must be unique, got {ids}")
         seen: set[tuple[int, int]] = set()
         dims: set[tuple[int, int]] = set()
-        for split, trajs in (("train", self.train_trajectories), ("test", self.test_trajectories)):
+        for split, trajs in (
+            ("train", self.train_trajectories),
+            ("validation", self.validation_trajectories),
+            ("test", self.test_trajectories),
+        ):
             for t in trajs:
                 if not isinstance(t, TrajectoryData):
                     raise DataError(f"{split}_trajectories must hold TrajectoryData, got {type(t).__name__}")
@@ -591,12 +598,25 @@ class WindowBatch:
         b, t, ns = self.on_points.shape[:3]
         return int(b * t * (ns + self.off_points.shape[2]))
 
+    _PER_WINDOW = ("object_index", "contact_index", "nominal")
+
+    def first_steps(self, k: int) -> WindowBatch:
+        """The same windows cut to their first ``k`` steps (every per-step field sliced along T)."""
+        return WindowBatch(
+            **{
+                f.name: (v if v is None or f.name in self._PER_WINDOW else v[:, :k])
+                for f in fields(self)
+                for v in (getattr(self, f.name),)
+            }
+        )
+
 
 class WindowSampler:
     """Horizon windows over trajectories and their per-step supervision (see :class:`SupervisionConfig`).
 
     A window is ``(trajectory position, t0)`` with steps ``t0 .. t0 + w`` all present; trajectories shorter
-    than ``w + 1`` steps give none.
+    than ``w + 1`` steps give none. ``contact_rows`` maps each training step to its contact-latent row;
+    ``None`` for held-out (validation) trajectories, whose windows carry row 0 and get their latent inferred.
     """
 
     def __init__(
@@ -608,7 +628,7 @@ class WindowSampler:
         n_off: int,
         n_nominal: int,
         supervision: SupervisionConfig,
-        contact_rows: dict[tuple[int, int, int], int],
+        contact_rows: dict[tuple[int, int, int], int] | None,
     ) -> None:
         if horizon < 0:
             raise ValueError(f"horizon w must be >= 0, got {horizon}")
@@ -722,14 +742,18 @@ class WindowSampler:
             tr = self.trajectories[j]
             first = tr.steps[t0]
             key = (first.object_index, first.trajectory, first.step)
-            if key not in self.contact_rows:
+            if self.contact_rows is None:
+                row = 0  # windows of held-out trajectories: their latent is inferred, never looked up
+            elif key in self.contact_rows:
+                row = self.contact_rows[key]
+            else:
                 raise DataError(
                     f"step {first.step} of trajectory {first.trajectory} (object {first.object_index}) "
                     "has no "
                     "contact latent; only training trajectories can be sampled for stage 2"
                 )
             cols["object_index"].append(np.int64(first.object_index))
-            cols["contact_index"].append(np.int64(self.contact_rows[key]))
+            cols["contact_index"].append(np.int64(row))
             per: dict[str, list[np.ndarray]] = {
                 k: [] for k in ("w", "p", "a", "nw", "pm", "on", "nr", "of", "sd", "mk", "lo")
             }
@@ -880,6 +904,7 @@ def synthetic_training_data(
     cloud_points: int = 600,
     seed: int = 0,
     truth_points: int = 0,
+    validation_trajectories: int = 0,
 ) -> TrainingData:
     """Analytic paddles (box blade + capsule handle) pressed on a fake table, with exact nominal SDFs.
 
@@ -888,6 +913,9 @@ def synthetic_training_data(
     the force is ``stiffness * depth`` (plus friction-like tangential parts), the torque ``r x F`` about the
     sensor, and the blade bends by ``bend_per_newton * Fz`` (see ``_Paddle.bend``). Partial clouds are the
     deformed surface points facing a fixed viewpoint, with 2e-3 noise. Deterministic in ``seed``.
+
+    ``validation_trajectories`` more per object (after the training ones) go to
+    :attr:`TrainingData.validation_trajectories`.
 
     ``truth_points > 0`` also gives every step its ground truth, ``StepData.true_surface``: that many
     area-uniform points of the *whole* deformed surface (no occlusion, no noise), bent by the step's exact
@@ -956,8 +984,10 @@ def synthetic_training_data(
             )
         return TrajectoryData(out)
 
-    train, test = [], []
+    train, test, validation = [], [], []
+    n_tv = train_trajectories + validation_trajectories
     for obj in range(num_objects):
-        for j in range(train_trajectories + test_trajectories):
-            (train if j < train_trajectories else test).append(trajectory(obj, j))
-    return TrainingData(objects, train, test)
+        for j in range(n_tv + test_trajectories):
+            split = train if j < train_trajectories else validation if j < n_tv else test
+            split.append(trajectory(obj, j))
+    return TrainingData(objects, train, test, validation)

@@ -14,7 +14,10 @@ away from it for the tools we scan; the nominal cloud has normals on both faces 
 (``nominal_scan`` shows both and merges them apart), so the sign flips correctly across it.
 
 Trajectories (episodes) are split 9:1 into train/test per object, in episode order after a seeded shuffle
-(the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the rig config) are excluded.
+(the paper: 25 train + 3 test of 28); of the training ones, ``validation_fraction`` (at least one of three
+or more) are held out for validation (:func:`validation_count`): training never fits them and stops a stage
+when their prediction losses stop improving. Held-out objects (``split: test`` in the rig config) are
+excluded.
 A cache (``<recordings>/.virdo_cache/<key>.pkl``, keyed on the files' paths, sizes and modification times
 and the options) makes a second run start fast.
 """
@@ -30,12 +33,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from rig.errors import RecordingError
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
 CACHE_DIR = ".virdo_cache"
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 #: Farther from the cloud than its sampling scale (the median distance of a sample to its 8th neighbour),
 #: a point is inside only when the direction from its nearest cloud point makes an angle with that point's
@@ -55,9 +59,15 @@ class DatasetOptions:
     n_off_uniform: int = 10000
     near_sigma: float = 0.02
     test_fraction: float = 0.1
+    #: of each object's training trajectories, this share (at least one where it has three or more) is
+    #: held out for validation: training watches its prediction losses to stop when a stage converges
+    validation_fraction: float = 0.1
     seed: int = 0
     max_cloud_points: int = 4000
     include_test_objects: bool = False
+    #: give each step the scanner's viewpoint (from the session's rig frames and the wrist pose), so the
+    #: free-space supervision casts its rays towards the real scanner (off: an orthographic guess)
+    viewpoint: bool = True
 
 
 @dataclass(frozen=True)
@@ -67,6 +77,22 @@ class SessionRef:
     object_id: str
     split: str
     episodes: tuple[Path, ...]
+    #: the scanner's position in the base frame (m), from the session's rig config (``frames.camera_to_base``)
+    camera: tuple[float, float, float] | None = None
+
+
+def camera_position(info: dict) -> tuple[float, float, float] | None:
+    """The scanner's position in the base frame from a session.yaml mapping (its rig config's
+    ``frames.camera_to_base`` translation), or ``None`` when the session does not say."""
+    frames = (info.get("rig") or {}).get("frames") or {}
+    t = (frames.get("camera_to_base") or {}).get("translation")
+    if t is None:
+        return None
+    try:
+        v = tuple(float(x) for x in t)
+    except (TypeError, ValueError):
+        return None
+    return v if len(v) == 3 and all(np.isfinite(v)) else None  # type: ignore[return-value]
 
 
 def find_sessions(root: Path) -> list[SessionRef]:
@@ -96,7 +122,11 @@ def find_sessions(root: Path) -> list[SessionRef]:
         episodes = tuple(sorted(p for p in meta.parent.glob("episode_*.mcap") if p.name.count(".") == 1))
         from rig.collect import session_protocol
 
-        out.append(SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, episodes))
+        out.append(
+            SessionRef(
+                meta.parent, str(session_protocol(info)), str(obj), split, episodes, camera_position(info)
+            )
+        )
     return out
 
 
@@ -122,6 +152,11 @@ def sort_sessions(
     return nominal, {k: sorted(v) for k, v in contact.items()}, splits
 
 
+def episode_cameras(sessions: list[SessionRef]) -> dict[Path, tuple[float, float, float] | None]:
+    """The scanner position (base frame, m) each episode was recorded with (its session's rig config)."""
+    return {ep: s.camera for s in sessions for ep in s.episodes}
+
+
 def record_pose(rec) -> np.ndarray:
     """A ``StepRecord``'s wrist pose p_t, ``(7,)``: position (m, base frame), quaternion ``(x, y, z, w)``."""
     q = rec.wrist_pose.orientation
@@ -129,21 +164,41 @@ def record_pose(rec) -> np.ndarray:
 
 
 def step_from_record(
-    rec, object_index: int, trajectory: int, step: int, rng: np.random.Generator, max_points: int
+    rec,
+    object_index: int,
+    trajectory: int,
+    step: int,
+    rng: np.random.Generator,
+    max_points: int,
+    camera: tuple[float, float, float] | np.ndarray | None = None,
 ) -> StepData:
     """One recorded ``StepRecord`` as :class:`StepData`: the cloud (at most ``max_points``, drawn with
     ``rng``) and its normals normalized with the step's recorded normalization; pose as position +
-    quaternion (position only for 3-D actions, the chain)."""
+    quaternion (position only for 3-D actions, the chain). ``camera``: the scanner's position in the base
+    frame (:func:`camera_position`); it becomes the step's ``viewpoint`` in the normalized wrist frame
+    (the wrist pose at the scan), which the free-space supervision of training casts its rays towards."""
     scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
     pts = rec.cloud.valid_xyz().astype(np.float64)
     nrm = np.stack([rec.cloud.field_array(f"normal_{a}") for a in "xyz"], axis=-1).reshape(-1, 3)
     pts, nrm = _subsample(pts, nrm, max_points, rng)
     pose = record_pose(rec)
+    viewpoint = None
+    if camera is not None:
+        R = Rotation.from_quat(pose[3:]).as_matrix()
+        viewpoint = (R.T @ (np.asarray(camera, dtype=float) - pose[:3]) - offset) * scale
     action = np.asarray(rec.action_executed, dtype=float)
     if action.shape[0] == 3:
         pose = pose[:3]
     return StepData(
-        object_index, trajectory, step, (pts - offset) * scale, nrm, rec.wrench.to_array(), pose, action
+        object_index,
+        trajectory,
+        step,
+        (pts - offset) * scale,
+        nrm,
+        rec.wrench.to_array(),
+        pose,
+        action,
+        viewpoint,
     )
 
 
@@ -219,6 +274,14 @@ def signed_distance_samples(
     return q.astype(np.float32), sdf.astype(np.float32)
 
 
+def validation_count(n_train: int, fraction: float) -> int:
+    """How many of an object's ``n_train`` training trajectories validation takes: ``round(fraction *
+    n_train)``, at least one when there are three or more (and ``fraction > 0``), none with fewer."""
+    if fraction <= 0 or n_train < 3:
+        return 0
+    return min(n_train - 2, max(1, round(n_train * fraction)))
+
+
 def _subsample(
     a: np.ndarray, b: np.ndarray, n: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -250,6 +313,7 @@ def build_training_data(
 
     rng = np.random.default_rng(opts.seed)
     nominal, contact, splits = sort_sessions(sessions)
+    cameras = episode_cameras(sessions) if opts.viewpoint else {}
     wanted = sorted(o for o in contact if opts.include_test_objects or splits.get(o) != "test")
     if not wanted:
         raise RecordingError(
@@ -259,6 +323,7 @@ def build_training_data(
     norms: dict[str, dict] = {}
     train: list[TrajectoryData] = []
     test: list[TrajectoryData] = []
+    validation: list[TrajectoryData] = []
     for oi, obj in enumerate(wanted):
         if obj not in nominal and not obj.startswith("bike_chain"):
             raise RecordingError(
@@ -271,7 +336,11 @@ def build_training_data(
             steps = []
             for rec in iter_steps(ep):
                 scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
-                steps.append(step_from_record(rec, oi, episode_no, len(steps), rng, opts.max_cloud_points))
+                steps.append(
+                    step_from_record(
+                        rec, oi, episode_no, len(steps), rng, opts.max_cloud_points, cameras.get(ep)
+                    )
+                )
             if steps:
                 trajectories.append(steps)
         if not trajectories:
@@ -287,13 +356,15 @@ def build_training_data(
         norms[obj] = {"scale": float(scale), "offset": [float(v) for v in offset]}
         order = rng.permutation(len(trajectories))
         n_test = max(1, round(len(trajectories) * opts.test_fraction)) if len(trajectories) > 1 else 0
+        n_val = validation_count(len(trajectories) - n_test, opts.validation_fraction)
         for rank, t in enumerate(order):
-            (test if rank < n_test else train).append(TrajectoryData(trajectories[t]))
+            split = test if rank < n_test else validation if rank < n_test + n_val else train
+            split.append(TrajectoryData(trajectories[t]))
         say(
             f"dataset: {obj}: {len(p)} nominal points, {len(trajectories)} trajectories "
-            f"({len(trajectories) - n_test} train, {n_test} test)"
+            f"({len(trajectories) - n_test - n_val} train, {n_val} validation, {n_test} test)"
         )
-    data = TrainingData(objects, train, test)
+    data = TrainingData(objects, train, test, validation)
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache.with_suffix(".tmp")
     with tmp.open("wb") as f:
@@ -311,8 +382,12 @@ def write_split(run_dir: Path, data: TrainingData, root: Path) -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ids = [o.object_id for o in data.objects]
-    split: dict[str, dict[str, list[str]]] = {"train": {}, "test": {}}
-    for name, trajs in (("train", data.train_trajectories), ("test", data.test_trajectories)):
+    split: dict[str, dict[str, list[str]]] = {"train": {}, "validation": {}, "test": {}}
+    for name, trajs in (
+        ("train", data.train_trajectories),
+        ("validation", data.validation_trajectories),
+        ("test", data.test_trajectories),
+    ):
         for t in trajs:
             split[name].setdefault(ids[t.object_index], []).append(trajectory_fingerprint(t))
     doc = {"recordings": str(Path(root).resolve()), "objects": ids, **split}

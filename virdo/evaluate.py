@@ -16,7 +16,9 @@ From a run folder (``rig train``) and a recordings folder it runs, for every con
 **Splits.** A trajectory of an object the run was trained on is ``train`` when its content key
 (:func:`virdo.dataset.trajectory_fingerprint`) is among the run's training trajectories
 (``<run>/dataset.json``; without it, the split :func:`virdo.dataset.build_training_data` makes of these
-recordings), else ``test`` (the paper's "unseen trajectories" of train objects). Objects the run does not
+recordings), ``validation`` when it is among the run's validation trajectories (held out of training to
+decide convergence; reported in ``report.json``, not in the paper's tables), else ``test`` (the paper's
+"unseen trajectories" of train objects). Objects the run does not
 know, or that the rig config holds out (``split: test``), are **unseen objects**: their object code is
 inferred from their nominal scan (:func:`virdo.filter.infer_object_code`, object module frozen), then the
 same estimation and prediction run on all their trajectories (the paper's "Test Obj." columns).
@@ -103,7 +105,10 @@ __all__ = [
     "EvalError",
     "EvalTrajectory",
     "GroundTruth",
+    "comparison",
+    "comparison_block",
     "evaluate",
+    "format_comparison",
     "format_main_tables",
     "load_trajectories",
 ]
@@ -373,13 +378,16 @@ def load_trajectories(
         )
     known = {o: i for i, o in enumerate(object_ids)}
     if split_doc is None:
-        trained = set()
+        trained: set[str] = set()
+        validated: set[str] = set()
         if any(o in known and splits.get(o) != "test" for o in contact):
             data, _ = build_training_data(Path(recordings), say=lambda _m: None)
             trained = {trajectory_fingerprint(t) for t in data.train_trajectories}
+            validated = {trajectory_fingerprint(t) for t in data.validation_trajectories}
             say("eval: the run folder has no dataset.json; using the split these recordings give")
     else:
         trained = {fp for fps in split_doc["train"].values() for fp in fps}
+        validated = {fp for fps in (split_doc.get("validation") or {}).values() for fp in fps}
     rng = np.random.default_rng(cfg.seed)
     objects: dict[str, EvalObject] = {}
     out: list[EvalTrajectory] = []
@@ -407,7 +415,8 @@ def load_trajectories(
             if unseen:
                 split = "unseen"
             else:
-                split = "train" if trajectory_fingerprint(TrajectoryData(steps)) in trained else "test"
+                fp = trajectory_fingerprint(TrajectoryData(steps))
+                split = "train" if fp in trained else "validation" if fp in validated else "test"
             if cfg.max_trajectories is not None and per_split.get(split, 0) >= cfg.max_trajectories:
                 continue
             per_split[split] = per_split.get(split, 0) + 1
@@ -722,6 +731,8 @@ def evaluate(
                     rows.append(_row(traj, group, t, name, "estimation", sc, None, None))
                     if keep and name == "virdo":
                         fig_steps.setdefault(t, {})["estimation"] = sc
+                    if keep and name == "rigid":
+                        fig_steps.setdefault(t, {})["nominal"] = sc
                     if o.prediction is not None:
                         nxt = traj.steps[t + 1]
                         sp = scorer.score(
@@ -853,7 +864,7 @@ def _summarize(
                 "object_code_loss": code_fit.get(o.object_id),
                 "trajectories": {
                     s: sum(1 for t in trajs if t.object_id == o.object_id and t.split == s)
-                    for s in ("train", "test", "unseen")
+                    for s in ("train", "validation", "test", "unseen")
                 },
             }
             for o in objects.values()
@@ -928,18 +939,29 @@ def _nominal_stat(report: dict[str, Any], unseen: bool) -> dict[str, Any]:
 
 
 def table1(report: dict[str, Any]) -> str:
-    """Paper Tab. 1: CD x1e3 of estimation and prediction on train and test trajectories (VIRDO++)."""
-    col = report["paper_column"]
-    paper = PAPER["table1"][col]
+    """Paper Tab. 1's layout with this run's numbers: CD x1e3 of estimation and prediction on train and test
+    trajectories (VIRDO++); the paper's own figures are :func:`paper_table1`."""
     ch = report["chamfer_x1e3"].get("virdo", {})
     rows = []
     for split in ("train", "test"):
         for kind, short in (("estimation", "Est."), ("prediction", "Pred.")):
             stat = ch.get(split, {}).get(kind)
             n = stat["count"] if stat else 0
-            rows.append([f"{split.title()} {short}", _ms(stat), str(n), _pp(paper[split, kind])])
+            rows.append([f"{split.title()} {short}", _ms(stat), str(n)])
+    return _table(["CD (x1e3)", "VIRDO++ (this run)", "steps"], rows)
+
+
+def paper_table1(report: dict[str, Any]) -> str:
+    """The paper's Tab. 1 (real robot), the column of the report's task (spatula or chain)."""
+    col = report["paper_column"]
+    paper = PAPER["table1"][col]
+    rows = [
+        [f"{split.title()} {short}", _pp(paper[split, kind])]
+        for split in ("train", "test")
+        for kind, short in (("estimation", "Est."), ("prediction", "Pred."))
+    ]
     title = "Spatula w/ table" if col == "spatula" else "Bike chain"
-    return _table(["CD (x1e3)", "rig (ours)", "steps", f"paper: {title}"], rows)
+    return _table(["CD (x1e3)", f"paper: {title}"], rows)
 
 
 def table3(report: dict[str, Any]) -> tuple[str, str]:
@@ -997,10 +1019,10 @@ def table3(report: dict[str, Any]) -> tuple[str, str]:
 
 
 def table2(report: dict[str, Any]) -> str:
-    """Paper Tab. 2: contact-line endpoint error (mm), estimation and prediction, full / w/o c_t / rigid."""
+    """Paper Tab. 2's layout with this run's numbers: contact-line endpoint error (mm), estimation and
+    prediction, full / w/o c_t / rigid; the paper's own figures are :func:`paper_table2`."""
     g = _ablation_group(report)
     ct = report["contact_line_mm"]
-    p = PAPER["table2"]
     rows = []
     for kind, name in (("estimation", "Contact Est."), ("prediction", "Contact Pred.")):
         ours = [
@@ -1009,9 +1031,18 @@ def table2(report: dict[str, Any]) -> str:
             else _ms(ct[m].get(g, {}).get(kind), 2)
             for m in METHODS
         ]
-        rows.append([name, *ours, *[_pp(p[kind][m]) for m in METHODS]])
-    header = ["L2 error [mm]", "VIRDO++", "w/o c_t", "Rigid", "paper VIRDO++", "paper w/o c_t", "paper Rigid"]
-    return _table(header, rows)
+        rows.append([name, *ours])
+    return _table(["L2 error [mm]", "VIRDO++", "w/o c_t", "Rigid"], rows)
+
+
+def paper_table2() -> str:
+    """The paper's Tab. 2 (real robot)."""
+    p = PAPER["table2"]
+    rows = [
+        [name, *[_pp(p[kind][m]) for m in METHODS]]
+        for kind, name in (("estimation", "Contact Est."), ("prediction", "Contact Pred."))
+    ]
+    return _table(["L2 error [mm]", "paper VIRDO++", "paper w/o c_t", "paper Rigid"], rows)
 
 
 def table5(report: dict[str, Any]) -> str:
@@ -1027,39 +1058,144 @@ def table5(report: dict[str, Any]) -> str:
             + [f"{w[c]['mean']:.2f} ({w[c]['std']:.2f})" for c in COMPONENTS]
             + [f"{w['force_norm']['mean']:.3f}", f"{w['torque_norm']['mean']:.3f}", str(w["count"])]
         )
+    return _table(_TABLE5_HEADER, rows)
+
+
+def paper_table5(report: dict[str, Any]) -> str:
+    """The paper's Tab. 5 (real robot), the rows of the report's task."""
     col = "spatula" if report["paper_column"] == "spatula" else "chain"
+    rows = []
     for split in ("train", "test"):
         vals = PAPER["table5"][f"{col} {split}"]
         rows.append([f"paper {col} {split}"] + [_pp(v, 2) for v in vals] + ["-", "-", "-"])
-    header = [
-        "f_hat - f",
-        "fx [N]",
-        "fy [N]",
-        "fz [N]",
-        "tx [Nm]",
-        "ty [Nm]",
-        "tz [Nm]",
-        "force norm [N]",
-        "torque norm [Nm]",
-        "n",
-    ]
-    return _table(header, rows)
+    return _table(_TABLE5_HEADER, rows)
+
+
+_TABLE5_HEADER = [
+    "f_hat - f",
+    "fx [N]",
+    "fy [N]",
+    "fz [N]",
+    "tx [Nm]",
+    "ty [Nm]",
+    "tz [Nm]",
+    "force norm [N]",
+    "torque norm [Nm]",
+    "n",
+]
+
+
+#: the comparison's metrics: key, title, digits
+COMPARISON_METRICS = (
+    ("est", "estimation CD x1e3", 3),
+    ("pred", "prediction CD x1e3", 3),
+    ("line_est", "contact line est. [mm]", 2),
+    ("line_pred", "contact line pred. [mm]", 2),
+    ("force", "wrench pred. force [N]", 3),
+    ("torque", "wrench pred. torque [Nm]", 4),
+)
+
+
+def _finite_mean(values: Sequence[float | None]) -> float:
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def comparison_block(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per method, the comparison's figures over ``rows`` (report step rows): mean estimation and prediction
+    CD x1e3, contact-line error (mm; steps without a line left out), wrench prediction force and torque
+    error norms, meshing failures and the number of estimated steps."""
+    out: dict[str, dict[str, Any]] = {}
+    for m in METHODS:
+        rs = [r for r in rows if r["method"] == m]
+        if not rs:
+            continue
+        est = [r for r in rs if r["kind"] == "estimation"]
+        pred = [r for r in rs if r["kind"] == "prediction"]
+        e = np.array([np.subtract(r["wrench_pred"], r["wrench_true"]) for r in pred if r["wrench_pred"]])
+        out[m] = {
+            "est": _finite_mean([r["chamfer_x1e3"] for r in est]),
+            "pred": _finite_mean([r["chamfer_x1e3"] for r in pred]),
+            "line_est": _finite_mean([r["contact_mm"] for r in est]),
+            "line_pred": _finite_mean([r["contact_mm"] for r in pred]),
+            "force": float(np.linalg.norm(e[:, :3], axis=1).mean()) if len(e) else float("nan"),
+            "torque": float(np.linalg.norm(e[:, 3:], axis=1).mean()) if len(e) else float("nan"),
+            "failed": sum(1 for r in rs if r["mesh_error"]),
+            "steps": len(est),
+        }
+    return out
+
+
+def comparison(report: dict[str, Any]) -> dict[str, Any]:
+    """VIRDO++ against its baselines on the same trajectories: :func:`comparison_block` of the training
+    objects' test trajectories (``test``), of all held-out objects together (``held_out``), of the training
+    trajectories (``train``), and per object over its test or held-out trajectories (``objects``)."""
+    rows = report["steps"]
+    objects = sorted({r["object"] for r in rows})
+    return {
+        "test": comparison_block([r for r in rows if r["group"] == "test"]),
+        "held_out": comparison_block([r for r in rows if r["group"].startswith("unseen:")]),
+        "train": comparison_block([r for r in rows if r["group"] == "train"]),
+        "objects": {
+            o: comparison_block(
+                [r for r in rows if r["object"] == o and r["group"] not in ("train", "validation")]
+            )
+            for o in objects
+        },
+    }
+
+
+def _cmp(v: float | None, digits: int) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def format_comparison(block: dict[str, dict[str, Any]]) -> str:
+    """A :func:`comparison_block` as a Markdown table with the ratios rigid / VIRDO++ and w/o c_t / VIRDO++
+    (above 1: VIRDO++ is better)."""
+    cols = [m for m in METHODS if m in block]
+    header = ["metric", *(METHOD_TITLES[m] for m in cols), "rigid / VIRDO++", "w/o c_t / VIRDO++"]
+    rows = []
+    for key, name, digits in COMPARISON_METRICS:
+        ours = block.get("virdo", {}).get(key)
+        ratios = [
+            _cmp(block[m][key] / ours, 2) if m in block and ours and math.isfinite(ours) else "-"
+            for m in ("rigid", "wo_contact")
+        ]
+        rows.append([name, *(_cmp(block[m][key], digits) for m in cols), *ratios])
+    failed = {METHOD_TITLES[m]: block[m]["failed"] for m in cols if block[m]["failed"]}
+    note = f"{block.get('virdo', {}).get('steps', 0)} estimated steps per method" + (
+        f"; steps with no surface to mesh (left out of the means): {failed}" if failed else ""
+    )
+    return _table(header, rows) + "\n\n" + note
 
 
 def format_main_tables(report: dict[str, Any]) -> str:
-    """The report's main tables (paper Tab. 1 and Tab. 3), as ``rig eval`` prints them."""
+    """What ``rig eval`` prints: first VIRDO++ against w/o c_t and the rigid body on the same trajectories
+    (the comparison that decides whether the model helps), then the paper's real-robot figures as context."""
+    cmp = comparison(report)
+    parts = []
+    for key, title in (
+        ("test", "Training objects, test trajectories"),
+        ("held_out", "Held-out objects (object code inferred)"),
+        ("train", "Training objects, training trajectories"),
+    ):
+        if cmp[key]:
+            parts += [
+                f"{title}: VIRDO++ against its baselines on the same steps",
+                format_comparison(cmp[key]),
+            ]
+    if "wo_contact" not in cmp["test"] and "wo_contact" not in cmp["held_out"]:
+        parts.append("w/o c_t: not trained (train it with `rig train DIR --with-ablation`)")
     ours3, paper3 = table3(report)
-    return "\n\n".join(
-        [
-            "State estimation and prediction, Chamfer distance x1e3, mean (std) (paper Tab. 1):",
-            table1(report),
-            f"Ablation ({_ablation_group(report)} trajectories of the training objects) and unseen objects "
-            "(paper Tab. 3), rig:",
-            ours3,
-            "the paper's:",
-            paper3,
-        ]
-    )
+    parts += [
+        "The paper's layout (Tab. 1 and Tab. 3) of the same numbers, rig:",
+        table1(report),
+        ours3,
+        "For context only: the paper's figures, measured on a real Franka Panda with real spatulas that bend "
+        "by centimetres (not this data; not comparable figure by figure):",
+        paper3,
+    ]
+    return "\n\n".join(parts)
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -1089,25 +1225,50 @@ def format_report(report: dict[str, Any]) -> str:
         f"- one filter step (estimate + predict): {fs['mean']:.3f} s mean over {fs['count']} steps; "
         f"whole evaluation {report['seconds']:.0f} s",
         "",
-        "## State estimation and prediction (paper Tab. 1)",
+        "## VIRDO++ against its baselines, on the same steps",
+        "",
+        "The result of this run: the full model (particle filter over c_t), the model without c_t and the "
+        "rigid nominal shape, scored on the same trajectories. Ratios above 1: VIRDO++ is better.",
+        "",
+    ]
+    cmp = comparison(report)
+    for key, title in (
+        ("test", "Training objects, test trajectories"),
+        ("held_out", "Held-out objects (object code inferred)"),
+        ("train", "Training objects, training trajectories"),
+    ):
+        if cmp[key]:
+            lines += [f"### {title}", "", format_comparison(cmp[key]), ""]
+    lines += ["### Per object (test or held-out trajectories): estimation / prediction CD x1e3", ""]
+    obj_rows = []
+    for oid, block in cmp["objects"].items():
+        if "virdo" not in block:
+            continue
+        obj_rows.append(
+            [oid]
+            + [
+                f"{_cmp(block[m]['est'], 3)} / {_cmp(block[m]['pred'], 3)}" if m in block else "-"
+                for m in METHODS
+            ]
+            + [_cmp(report["objects"][oid]["nominal_chamfer_x1e3"], 3)]
+        )
+    lines += [_table(["object", "VIRDO++", "w/o c_t", "rigid", "nominal CD"], obj_rows), ""]
+    lines += [
+        "## This run in the paper's layout",
+        "",
+        "State estimation and prediction (paper Tab. 1):",
         "",
         table1(report),
         "",
-        f"## Ablation and unseen objects (paper Tab. 3; ablation columns on the {_ablation_group(report)} "
-        "trajectories of the training objects)",
-        "",
-        "rig:",
+        f"Ablation and unseen objects (paper Tab. 3; ablation columns on the {_ablation_group(report)} "
+        "trajectories of the training objects):",
         "",
         ours3,
-        "",
-        "the paper's:",
-        "",
-        paper3,
         "",
         "Wr. - Pred. is the 6-D norm ||f_hat_{t+1} - f_{t+1}|| (N and N*m together); the rigid body has no "
         "dynamics, so its wrench prediction holds the last measurement.",
         "",
-        "## Contact line (paper Tab. 2)",
+        "Contact line (paper Tab. 2):",
         "",
         table2(report),
         "",
@@ -1116,9 +1277,23 @@ def format_report(report: dict[str, Any]) -> str:
         "farthest points; the error is the mean distance of matched endpoints. A step where no contact is "
         "found although there is one counts as failed.",
         "",
-        "## Wrench prediction errors (paper Tab. 5, appendix)",
+        "Wrench prediction errors (paper Tab. 5, appendix):",
         "",
         table5(report),
+        "",
+        "## For context: the paper's real-robot figures",
+        "",
+        "Measured by the paper on a real Franka Panda with real spatulas that bend by centimetres: other "
+        "objects, other data, other ground truth. They show the scale of the method's results, not a "
+        "figure to compare this run with one by one; the comparison above is the result.",
+        "",
+        paper_table1(report),
+        "",
+        paper3,
+        "",
+        paper_table2(),
+        "",
+        paper_table5(report),
         "",
         "## Objects",
         "",
@@ -1128,8 +1303,8 @@ def format_report(report: dict[str, Any]) -> str:
         cd = o["nominal_chamfer_x1e3"]
         lines.append(
             f"- {oid}{' (unseen, object code inferred)' if o['unseen'] else ''}: nominal CD x1e3 "
-            f"{'-' if cd is None else f'{cd:.3f}'}; trajectories train {tr['train']}, test {tr['test']}, "
-            f"unseen {tr['unseen']}"
+            f"{'-' if cd is None else f'{cd:.3f}'}; trajectories train {tr['train']}, validation "
+            f"{tr.get('validation', 0)}, test {tr['test']}, unseen {tr['unseen']}"
         )
     lines += ["", "## Figures", ""]
     for name, text in report["figures"].items():
@@ -1167,36 +1342,46 @@ def _figures(
         traj: EvalTrajectory = figure["trajectory"]
         steps: dict[int, dict[str, _Scored]] = figure["steps"]
         shown = list(range(min(cfg.figure_steps, len(traj.steps))))
-        fig = plt.figure(figsize=(3.2 * len(shown), 6.4))
+        # side views (along the blade's width, wrist x: the bending shows as the blade's profile) of the
+        # nominal shape (the rigid body), the estimate and the prediction; then the estimate from the face
+        panels = [
+            ("nominal", "nominal (rigid)", (0.0, 0.0)),
+            ("estimation", "estimation", (0.0, 0.0)),
+            ("prediction", "prediction", (0.0, 0.0)),
+            ("estimation", "estimation, face", (15.0, -70.0)),
+        ]
+        fig = plt.figure(figsize=(3.2 * len(shown), 3.0 * len(panels)))
         for col, t in enumerate(shown):
             truth = _thin(traj.truth[t].surface, 2500)
-            for row, kind in enumerate(KINDS):
-                ax = fig.add_subplot(2, len(shown), row * len(shown) + col + 1, projection="3d")
+            lo, hi = truth.min(axis=0) - 0.1, truth.max(axis=0) + 0.1
+            for row, (kind, label, (elev, azim)) in enumerate(panels):
+                ax = fig.add_subplot(len(panels), len(shown), row * len(shown) + col + 1, projection="3d")
                 ax.scatter(*truth.T, s=0.3, c="black", alpha=0.5, linewidths=0)
                 sc = steps.get(t, {}).get(kind)
                 if sc is not None and sc.points is not None:
                     ax.scatter(*_thin(sc.points, 2500, 1).T, s=0.3, c="magenta", alpha=0.6, linewidths=0)
-                    ax.set_title(f"t={t} {kind[:4]}. CD {sc.chamfer:.2f}", fontsize=8)
+                    ax.set_title(f"t={t} {label}: CD {sc.chamfer:.2f}", fontsize=8)
                 else:
-                    ax.set_title(f"t={t} {kind[:4]}.: " + ("no surface" if sc else "none at t=0"), fontsize=8)
-                lo, hi = truth.min(axis=0) - 0.1, truth.max(axis=0) + 0.1
+                    ax.set_title(f"t={t} {label}: " + ("no surface" if sc else "none at t=0"), fontsize=8)
                 ax.set_xlim(lo[0], hi[0])
                 ax.set_ylim(lo[1], hi[1])
                 ax.set_zlim(lo[2], hi[2])
                 ax.set_box_aspect(tuple(hi - lo))
-                ax.view_init(elev=15, azim=-70)  # towards the blade's face (wrist y)
+                ax.view_init(elev=elev, azim=azim)
                 ax.tick_params(labelsize=5)
         fig.suptitle(
             f"{traj.object_id} {traj.episode.parent.name}/{traj.episode.name} ({traj.split}): reconstruction "
-            "(magenta) over ground truth (black), normalized wrist frame",
+            "(magenta) over the true deformed surface (black), normalized wrist frame; rows 1-3 from the "
+            "side of the blade (its bending is the profile), row 4 from its face",
             fontsize=9,
         )
         fig.tight_layout()
         fig.savefig(out_dir / "reconstruction.png", dpi=110)
         plt.close(fig)
         made["reconstruction.png"] = (
-            f"estimation (top) and prediction (bottom) of the first {len(shown)} steps of {traj.object_id} "
-            f"{traj.episode.name} ({traj.split}), reconstruction magenta over ground truth black"
+            f"the first {len(shown)} steps of {traj.object_id} {traj.episode.name} ({traj.split}): the "
+            "nominal shape (rigid body), the estimate and the prediction seen from the side of the blade, "
+            "and the estimate from its face; reconstruction magenta over the true deformed surface black"
         )
         if any(tr.contact_line is not None for tr in traj.truth) and traj.steps[0].pose.shape[0] == 7:
             _contact_figure(out_dir / "contact_line.png", traj, steps, shown, plt)

@@ -161,6 +161,15 @@ class VirdoConfig:
 
 PRESETS: dict[str, VirdoConfig] = {
     "paper": VirdoConfig(),
+    # what trains to convergence on a 2-core CPU (virdo.train's "cpu" preset): the paper's structure and
+    # code sizes at half the widths
+    "cpu": VirdoConfig(
+        object_hidden=(128, 128, 128),
+        deform_hidden=(128, 128),
+        hyper_hidden=64,
+        force_hidden=(64, 64),
+        action_hidden=(64, 64),
+    ),
     "tiny": VirdoConfig(
         object_code_dim=4,
         object_hidden=(32, 32, 32),

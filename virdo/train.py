@@ -89,6 +89,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "TrainingError",
+    "describe_stage",
     "load_run",
     "make_adam",
     "train",
@@ -127,12 +128,39 @@ written before keep theirs."""
 
 @dataclass(frozen=True)
 class StageConfig:
-    """Schedule of one stage: ``epochs``, per-process ``batch_size`` (objects or windows), Adam ``lr``."""
+    """Schedule of one stage.
+
+    Attributes:
+        epochs: the epoch budget (at most this many epochs).
+        batch_size: per-process batch (objects in stage 1, windows in stage 2).
+        lr: Adam's initial learning rate.
+        passes_per_epoch: passes over the items per epoch (module doc).
+        max_minutes: the stage's time budget (wall time of its steps and validations, kept across a
+            resume); ``None``: epochs only.
+        patience: stop the stage once the validation loss has not improved for this many validations in a
+            row (*converged*); 0: never stop early. Needs validation data (stage 2: validation
+            trajectories); without it the stage runs its budget.
+        lr_patience: multiply the learning rate by ``lr_factor`` after this many validations without
+            improvement (reduce on plateau, down to ``min_lr``); 0: constant learning rate.
+        lr_factor / min_lr: see ``lr_patience``.
+        validate_every: epochs between validations (also at the last epoch of the budget).
+        min_delta: an improvement counts when the validation loss falls below ``(1 - min_delta)`` times the
+            best so far.
+
+    At the end of a stage the model goes back to the weights of its best validation (when validation ran).
+    """
 
     epochs: int
     batch_size: int
     lr: float
     passes_per_epoch: int = 1
+    max_minutes: float | None = None
+    patience: int = 0
+    lr_patience: int = 0
+    lr_factor: float = 0.5
+    min_lr: float = 0.0
+    validate_every: int = 1
+    min_delta: float = 1e-3
 
     def __post_init__(self) -> None:
         if not isinstance(self.epochs, int) or self.epochs < 0:
@@ -143,6 +171,26 @@ class StageConfig:
             raise ValueError(f"passes_per_epoch must be an integer >= 1, got {self.passes_per_epoch!r}")
         if not isinstance(self.lr, int | float) or not self.lr > 0 or not math.isfinite(self.lr):
             raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+        if self.max_minutes is not None and (
+            isinstance(self.max_minutes, bool)
+            or not isinstance(self.max_minutes, int | float)
+            or not self.max_minutes > 0
+        ):
+            raise ValueError(f"max_minutes must be None or a number > 0, got {self.max_minutes!r}")
+        for name in ("patience", "lr_patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
+        if isinstance(self.validate_every, bool) or not isinstance(self.validate_every, int):
+            raise ValueError(f"validate_every must be an integer >= 1, got {self.validate_every!r}")
+        if self.validate_every < 1:
+            raise ValueError(f"validate_every must be an integer >= 1, got {self.validate_every!r}")
+        if not isinstance(self.lr_factor, int | float) or not 0 < self.lr_factor < 1:
+            raise ValueError(f"lr_factor must be in (0, 1), got {self.lr_factor!r}")
+        if not isinstance(self.min_lr, int | float) or not 0 <= self.min_lr < self.lr:
+            raise ValueError(f"min_lr must be >= 0 and below lr ({self.lr}), got {self.min_lr!r}")
+        if not isinstance(self.min_delta, int | float) or not 0 <= self.min_delta < 1:
+            raise ValueError(f"min_delta must be in [0, 1), got {self.min_delta!r}")
 
 
 @dataclass(frozen=True)
@@ -160,11 +208,20 @@ class TrainConfig:
         n_on / n_off: on- and off-surface points per shape or step (paper: 2000 / 20000).
         n_nominal: nominal points per window for the correspondence term.
         horizon: w of Eq. 2 (a window has w + 1 steps; not given in the paper).
+        val_windows / val_points / val_code_steps / val_code_lr: validation (see :func:`train`): at most
+            ``val_windows`` windows of the validation trajectories, evenly spread, drawn once with
+            ``val_points`` times the training's point counts; their first contact latent inferred with
+            ``val_code_steps`` Adam steps of size ``val_code_lr`` (:func:`virdo.losses.validation_loss`).
         seed: seeds model init, shuffling and point sampling.
         grad_clip: clip the global gradient norm (None: no clipping; the norm is logged either way).
         checkpoint_every_steps: also checkpoint every N optimizer steps (0: epoch ends only).
         max_steps: stop after this many optimizer steps in total (checkpointing first); None: run to the end.
         progress / plot: show the tqdm bar / write ``loss_curves.png`` at epoch ends.
+        object_module_from: a run folder (or checkpoint) trained on the same objects whose object module
+            (object codes and Psi_o) this run takes instead of training its own: stage 1 is skipped
+            (``status: shared``). ``rig train --with-ablation`` gives the w/o-c_t model the full model's,
+            so both stand on the same nominal shapes and the second stage 1 (identical by construction)
+            costs nothing.
     """
 
     model: VirdoConfig = field(default_factory=VirdoConfig)
@@ -177,22 +234,31 @@ class TrainConfig:
     n_off: int = 20000
     n_nominal: int = 2000
     horizon: int = 3
+    val_windows: int = 32
+    val_points: float = 0.25
+    val_code_steps: int = 20
+    val_code_lr: float = 0.01
     seed: int = 0
     grad_clip: float | None = None
     checkpoint_every_steps: int = 0
     max_steps: int | None = None
     progress: bool = True
     plot: bool = True
+    object_module_from: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_on", "n_nominal"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("n_off", "horizon", "seed", "checkpoint_every_steps"):
+        for name in ("n_off", "horizon", "seed", "checkpoint_every_steps", "val_windows", "val_code_steps"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 0):
             raise ValueError(f"TrainConfig.max_steps must be None or an integer >= 0, got {self.max_steps!r}")
+        if not isinstance(self.val_points, int | float) or not 0 < self.val_points <= 1:
+            raise ValueError(f"TrainConfig.val_points must be in (0, 1], got {self.val_points!r}")
+        if not isinstance(self.val_code_lr, int | float) or not self.val_code_lr > 0:
+            raise ValueError(f"TrainConfig.val_code_lr must be > 0, got {self.val_code_lr!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"TrainConfig.grad_clip must be None or > 0, got {self.grad_clip!r}")
 
@@ -250,6 +316,35 @@ def _merge(obj: Any, overrides: Mapping[str, Any], path: str) -> Any:
 
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
+    # what `rig train --preset auto` picks without CUDA: trains until validation stops improving, within a
+    # budget that keeps the standard fidelity dataset (bench/fidelity.py) under 45 min on 2 cores
+    "cpu": TrainConfig(
+        model=VirdoConfig.preset("cpu"),
+        stage1=StageConfig(
+            epochs=60,
+            batch_size=4,
+            lr=1e-3,
+            passes_per_epoch=25,
+            max_minutes=8.0,
+            patience=6,
+            lr_patience=3,
+            min_lr=5e-5,
+        ),
+        stage2=StageConfig(
+            epochs=100,
+            batch_size=4,
+            lr=5e-4,
+            passes_per_epoch=1,
+            max_minutes=30.0,
+            patience=6,
+            lr_patience=3,
+            min_lr=2e-5,
+        ),
+        n_on=800,
+        n_off=3200,
+        n_nominal=800,
+        horizon=3,
+    ),
     # CPU-sized: 40 stage-1 epochs bring a sim spatula's nominal Chamfer x1e3 to 0.4 in about 15 s on one
     # core (10 epochs: 2.8)
     "tiny": TrainConfig(
@@ -282,6 +377,9 @@ class TrainResult:
     complete: bool
     last_terms: dict[int, dict[str, float]]
     model: Virdo
+    #: per stage: how it ended (``status``: ``converged``, ``time budget`` or ``epoch budget``), epochs,
+    #: seconds, best validation loss and its epoch (:func:`describe_stage` puts it in words)
+    stages: dict[int, dict[str, Any]] = field(default_factory=dict)
 
 
 def _rng_states(sampler_state: dict[str, Any]) -> dict[str, Any]:
@@ -458,10 +556,16 @@ class _History:
 
     def __init__(self, rows: Sequence[Mapping[str, Any]] = ()) -> None:
         self.columns: dict[int, dict[str, list[float]]] = {}
+        self.validation: dict[int, list[tuple[float, float]]] = {}
         for r in rows:
             self.add(r)
 
     def add(self, row: Mapping[str, Any]) -> None:
+        if row.get("kind") == "validation":
+            self.validation.setdefault(int(row["stage"]), []).append(
+                (float(row["step"]), float(row["val_total"]))
+            )
+            return
         cols = self.columns.setdefault(int(row["stage"]), {})
         for k, v in row.items():
             if k == "step" or k not in _META:
@@ -492,6 +596,10 @@ def _plot(history: _History, path: Path) -> None:
             vals = np.where(vals > 0, vals, np.nan)
             if np.isfinite(vals).any():
                 ax.plot(steps, vals, label=name, lw=2.0 if name == "total" else 1.0)
+        val = history.validation.get(stage)
+        if val:
+            vs, vv = zip(*val, strict=True)
+            ax.plot(vs, vv, "k--o", ms=3, lw=1.2, label="validation (total)")
         ax.set_yscale("log")
         ax.set_xlabel("optimizer step")
         ax.set_title(f"stage {stage}: " + ("L_nominal" if stage == 1 else "L_tot (sum over the horizon)"))
@@ -507,6 +615,147 @@ def _plot(history: _History, path: Path) -> None:
 # ------------------------------------------------------------------------------------------------------------
 # Training
 # ------------------------------------------------------------------------------------------------------------
+
+
+_OBJECT_FIELDS = ("object_code_dim", "object_hidden", "hyper_hidden", "hyper_layers", "hyper_last_scale")
+
+
+def _copy_object_module(model: Virdo, source: Path, object_ids: list[str], dev: torch.device) -> None:
+    """Load the object codes and Psi_o of the run at ``source`` into ``model`` (``object_module_from``)."""
+    path = source / CHECKPOINT_NAME if source.is_dir() else source
+    if not path.is_file():
+        raise TrainingError(f"object_module_from {source}: no checkpoint there; train that run first")
+    ckpt = _load_checkpoint(path, dev)
+    if ckpt.get("object_ids") != object_ids:
+        raise TrainingError(
+            f"object_module_from {source}: trained on objects {ckpt.get('object_ids')}, this run has "
+            f"{object_ids}; both must use the same recordings"
+        )
+    theirs = ckpt["model_config"]
+    mine = model.cfg.to_dict()
+    diff = [f"{k}: {theirs.get(k)!r} vs {mine[k]!r}" for k in _OBJECT_FIELDS if theirs.get(k) != mine[k]]
+    if diff:
+        raise TrainingError(
+            f"object_module_from {source}: its object module has other sizes ({'; '.join(diff)})"
+        )
+    if (ckpt.get("tracking") or {}).get(1, {}).get("status") is None:
+        raise TrainingError(f"object_module_from {source}: its stage 1 has not finished; train it first")
+    state = {k: v for k, v in ckpt["model"].items() if k.startswith(("object_codes.", "object_hyper."))}
+    missing, _unexpected = model.load_state_dict(state, strict=False)
+    if any(k.startswith(("object_codes.", "object_hyper.")) for k in missing):
+        raise TrainingError(f"object_module_from {source}: its checkpoint lacks object-module weights")
+
+
+def _new_tracking(sc: StageConfig) -> dict[str, Any]:
+    return {
+        "status": None,
+        "epochs": 0,
+        "seconds": 0.0,
+        "best": None,
+        "best_epoch": None,
+        "best_step": None,
+        "bad": 0,
+        "since_lr": 0,
+        "patience": sc.patience,
+        "max_minutes": sc.max_minutes,
+        "history": [],
+    }
+
+
+def _update_tracking(track: dict[str, Any], value: float, epoch: int, step: int, sc: StageConfig) -> bool:
+    """Record one validation; ``True`` when it improved on the best so far by more than ``min_delta``."""
+    track["history"].append([epoch, step, float(value)])
+    best = track["best"]
+    if best is None or value < best - sc.min_delta * abs(best):
+        track.update(best=float(value), best_epoch=epoch, best_step=step, bad=0, since_lr=0)
+        return True
+    track["bad"] += 1
+    track["since_lr"] += 1
+    return False
+
+
+def describe_stage(track: Mapping[str, Any]) -> str:
+    """How a stage ended, in words (from :attr:`TrainResult.stages` or the checkpoint's ``tracking``)."""
+    epochs, minutes = track.get("epochs", 0), track.get("seconds", 0.0) / 60.0
+    best = track.get("best")
+    val = (
+        f"best validation {best:.5g} at epoch {track['best_epoch']}"
+        if best is not None
+        else "no validation data (its budget decides)"
+    )
+    status = track.get("status")
+    if status == "shared":
+        return f"skipped: the object module comes from {track.get('source')}"
+    if status == "converged":
+        head = (
+            f"converged: validation stopped improving for {track['patience']} validations ({val}), "
+            f"after {epochs} epochs"
+        )
+    elif status == "time budget":
+        head = f"hit its time budget ({track['max_minutes']:g} min) after {epochs} epochs; {val}"
+        if best is not None and track.get("bad", 0) == 0:
+            head += ", still improving"
+    elif status == "epoch budget":
+        head = f"ran its whole epoch budget ({epochs} epochs); {val}"
+        if best is not None and track.get("bad", 0) == 0:
+            head += ", still improving"
+    else:
+        head = f"running ({epochs} epochs so far)"
+    return f"{head}; {minutes:.1f} min"
+
+
+class _Validation:
+    """Fixed validation batches (drawn once, seeded) and their losses (see :func:`train`).
+
+    Stage 1: every nominal shape's on- and off-surface points (a fresh draw from its samples), scored by
+    L_sdf's data terms. Stage 2: windows of the validation trajectories (never trained on), scored by
+    :func:`virdo.losses.validation_loss`: infer the first step's contact latent from its cloud, then predict
+    the window's later steps (geometry and wrench) from it and the actions.
+    """
+
+    def __init__(self, data: TrainingData, cfg: TrainConfig, dev: torch.device) -> None:
+        rng = np.random.default_rng([cfg.seed, 99])
+        n_on = max(1, round(cfg.n_on * cfg.val_points))
+        n_off = round(cfg.n_off * cfg.val_points)
+        self.stage1 = NominalSampler(data.objects, n_on, n_off).sample(range(len(data.objects)), rng).to(dev)
+        self.stage2: list[Any] = []
+        trajs = data.validation_trajectories
+        if not trajs or cfg.stage2.epochs == 0:
+            return
+        sampler = WindowSampler(
+            data, trajs, cfg.horizon, n_on, n_off, cfg.n_nominal, cfg.supervision, contact_rows=None
+        )
+        n = len(sampler)
+        if n == 0:
+            return
+        ids = np.unique(np.linspace(0, n - 1, min(n, cfg.val_windows)).round().astype(int))
+        chunk = max(1, cfg.stage2.batch_size)
+        self.stage2 = [
+            sampler.sample([int(i) for i in ids[k : k + chunk]], rng).to(dev)
+            for k in range(0, len(ids), chunk)
+        ]
+
+    def available(self, stage: int) -> bool:
+        return stage == 1 or bool(self.stage2)
+
+    def run(self, model: Virdo, stage: int, cfg: TrainConfig) -> dict[str, float]:
+        w = cfg.weights
+        if stage == 1:
+            with torch.no_grad():
+                t = _losses.nominal_loss(model, self.stage1, w, cfg.loss)
+            sdf, normal = float(t["sdf"]), float(t["normal"])
+            return {"sdf": sdf, "normal": normal, "total": w.sdf * sdf + w.normal * normal}
+        sums: dict[str, float] = {}
+        count = 0
+        for batch in self.stage2:
+            b = int(batch.wrench.shape[0])
+            terms = _losses.validation_loss(
+                model, batch, w, cfg.loss, code_steps=cfg.val_code_steps, code_lr=cfg.val_code_lr
+            )
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * b
+            count += b
+        return {k: v / count for k, v in sums.items()}
 
 
 def make_adam(params: Sequence[nn.Parameter], lr: float) -> torch.optim.Adam:
@@ -632,6 +881,9 @@ def _train(
     opt_state: dict[str, Any] | None = None
     history = _History()
     contact_list = [list(k) for k in rows]
+    validation = _Validation(data, cfg, dev)
+    tracking: dict[int, dict[str, Any]] = {}
+    best_state: dict[str, torch.Tensor] | None = None
 
     if resume:
         ckpt = _load_checkpoint(ckpt_path, dev)
@@ -669,6 +921,8 @@ def _train(
             ckpt["global_step"],
         )
         opt_state = ckpt["optimizer"]
+        tracking = {int(k): dict(v) for k, v in (ckpt.get("tracking") or {}).items()}
+        best_state = ckpt.get("best_model")
         _restore_rng(ckpt["rng"])
         sampler_rng.bit_generator.state = ckpt["rng"]["sampler"][d.rank]
         normalization = normalization or dict(ckpt.get("normalization", {}))
@@ -676,8 +930,15 @@ def _train(
             kept = _read_metrics(metrics_path, global_step)
             _write_metrics(metrics_path, kept)
             history = _History(kept)
-    elif d.main:
-        metrics_path.unlink(missing_ok=True)
+    else:
+        if d.main:
+            metrics_path.unlink(missing_ok=True)
+        if cfg.object_module_from is not None:
+            _copy_object_module(model, Path(cfg.object_module_from), data.object_ids, dev)
+            tracking[1] = _new_tracking(cfg.stage1) | {
+                "status": "shared",
+                "source": str(cfg.object_module_from),
+            }
 
     last_terms: dict[int, dict[str, float]] = {}
     opt: torch.optim.Optimizer | None = None
@@ -708,17 +969,29 @@ def _train(
                 "normalization": normalization,
                 "object_ids": data.object_ids,
                 "contact_index": contact_list,
+                "tracking": tracking,
+                "best_model": best_state,
                 "software": {"torch": str(torch.__version__), "rig": _rig_version()},
             },
             ckpt_path,
         )
 
     def result(complete: bool) -> TrainResult:
-        return TrainResult(run_dir, ckpt_path, global_step, stage, epoch, complete, last_terms, model)
+        return TrainResult(
+            run_dir, ckpt_path, global_step, stage, epoch, complete, last_terms, model, dict(tracking)
+        )
+
+    def log_row(row: dict[str, Any]) -> None:
+        if not d.main:
+            return
+        history.add(row)
+        with open(metrics_path, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
 
     stages = {1: cfg.stage1, 2: cfg.stage2}
     while stage <= 2:
         sc = stages[stage]
+        track = tracking.setdefault(stage, _new_tracking(sc))
         model.set_stage(stage)
         params = [p for p in model.parameters() if p.requires_grad]
         opt = make_adam(params, sc.lr)
@@ -732,7 +1005,7 @@ def _train(
             )
         n_items = (len(data.objects) if stage == 1 else len(windows)) * sc.passes_per_epoch
         per_step = sc.batch_size * d.world
-        while epoch < sc.epochs:
+        while epoch < sc.epochs and track["status"] is None:
             order = _epoch_order(cfg.seed, stage, epoch, n_items, per_step)
             n_steps = len(order) // per_step
             bar = tqdm(
@@ -793,6 +1066,7 @@ def _train(
                 global_step += 1
                 step_in_epoch += 1
                 dt = time.perf_counter() - t0
+                track["seconds"] += dt
                 vals = dict(zip(names, values.tolist(), strict=True))
                 last_terms[stage] = vals
                 pts = batch.num_points * d.world / dt
@@ -800,12 +1074,11 @@ def _train(
                 epoch_points += batch.num_points * d.world
                 epoch_time += dt
                 epoch_steps += 1
+                lr_now = opt.param_groups[0]["lr"]
+                row = {"stage": stage, "epoch": epoch, "step": global_step, "lr": lr_now, **vals}
+                row.update(grad_norm=float(gnorm), points_per_s=pts, time_s=dt)
+                log_row(row)
                 if d.main:
-                    row = {"stage": stage, "epoch": epoch, "step": global_step, "lr": sc.lr, **vals}
-                    row.update(grad_norm=float(gnorm), points_per_s=pts, time_s=dt)
-                    history.add(row)
-                    with open(metrics_path, "a") as fh:
-                        fh.write(json.dumps(row) + "\n")
                     shown = ("sdf", "normal") if stage == 1 else ("geo", "pred")
                     bar.set_postfix_str(
                         f"loss {vals['total']:.4g} "
@@ -816,21 +1089,58 @@ def _train(
                 if cfg.checkpoint_every_steps and global_step % cfg.checkpoint_every_steps == 0:
                     save()
             bar.close()
-            if cfg.progress and d.main and epoch_steps:
-                tqdm.write(
-                    f"stage {stage} epoch {epoch + 1}/{sc.epochs}: "
-                    f"mean loss {epoch_loss / epoch_steps:.5g} over {epoch_steps} steps, "
-                    f"{epoch_points / max(epoch_time, 1e-9) / 1e3:.1f}k points/s",
-                    file=sys.stderr,
-                )
             epoch += 1
             step_in_epoch = 0
+            out_of_time = sc.max_minutes is not None and track["seconds"] >= 60.0 * sc.max_minutes
+            val_text = ""
+            if validation.available(stage) and (
+                epoch % sc.validate_every == 0 or epoch >= sc.epochs or out_of_time
+            ):
+                t0 = time.perf_counter()
+                val = validation.run(model, stage, cfg)
+                track["seconds"] += time.perf_counter() - t0
+                improved = _update_tracking(track, val["total"], epoch, global_step, sc)
+                if improved:
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                elif sc.lr_patience and track["since_lr"] >= sc.lr_patience:
+                    track["since_lr"] = 0
+                    for g in opt.param_groups:
+                        g["lr"] = max(sc.min_lr, g["lr"] * sc.lr_factor)
+                log_row(
+                    {"stage": stage, "epoch": epoch - 1, "step": global_step, "kind": "validation"}
+                    | {"lr": opt.param_groups[0]["lr"]}
+                    | {f"val_{k}": v for k, v in val.items()}
+                )
+                val_text = f", validation {val['total']:.5g}" + (" (best)" if improved else "")
+                if sc.patience and track["bad"] >= sc.patience:
+                    track["status"] = "converged"
+            if track["status"] is None and out_of_time:
+                track["status"] = "time budget"
+            if track["status"] is None and epoch >= sc.epochs:
+                track["status"] = "epoch budget"
+            if cfg.progress and d.main and epoch_steps:
+                tqdm.write(
+                    f"stage {stage} epoch {epoch}/{sc.epochs}: "
+                    f"mean loss {epoch_loss / epoch_steps:.5g} over {epoch_steps} steps, "
+                    f"{epoch_points / max(epoch_time, 1e-9) / 1e3:.1f}k points/s{val_text}",
+                    file=sys.stderr,
+                )
+            if track["status"] is not None:
+                track["epochs"] = epoch
+                if best_state is not None:
+                    model.load_state_dict(best_state)  # back to the best validation of this stage
+                if cfg.progress and d.main:
+                    tqdm.write(f"stage {stage}: {describe_stage(track)}", file=sys.stderr)
             save()
             if cfg.plot and d.main:
                 _plot(history, plot_path)
+        if track["status"] is None:  # a stage with nothing to do (epochs = 0)
+            track["status"] = "epoch budget"
+            track["epochs"] = epoch
         stage += 1
         epoch = 0
         step_in_epoch = 0
+        best_state = None
         opt = None
     save(complete=True)
     if cfg.plot and d.main and history:

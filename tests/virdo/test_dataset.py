@@ -20,6 +20,7 @@ def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: b
     rng = np.random.default_rng(0)
     cfg = minimal_raw_config("test")
     cfg["objects"] = {"spatula_1": {"kind": "spatula", "split": "train"}}
+    cfg["frames"] = {"camera_to_base": {"translation": [1.0, 0.5, 0.7], "rpy": [0.0, 0.0, 0.0]}}
     scale, offset = 1 / 0.13, np.array([0.0, 0.0, 0.12])
     if nominal:
         d = root / "20260101-000000_nominal_scan_spatula_1"
@@ -71,10 +72,14 @@ def test_recordings_become_training_data(tmp_path: Path) -> None:
     assert (obj.off_sdf < 0).any() and (obj.off_sdf > 0).any(), "points inside and outside the box"
     inside = np.all(np.abs(obj.off_points - [0, 0, 0]) < [0.02 / 0.13, 0.01 / 0.13, 0.1 / 0.13], axis=1)
     assert np.all(obj.off_sdf[inside] <= 1e-6), "points inside the box have negative signed distance"
-    assert len(data.train_trajectories) == 3 and len(data.test_trajectories) == 1, (
-        "9:1 split, at least one test"
-    )
+    # 9:1 split with at least one test trajectory; one of the three training ones held out for validation
+    assert len(data.test_trajectories) == 1
+    assert len(data.train_trajectories) == 2 and len(data.validation_trajectories) == 1
     step = data.train_trajectories[0].steps[1]
+    # the scanner's viewpoint in the step's normalized wrist frame (wrist pose = identity here)
+    np.testing.assert_allclose(
+        step.viewpoint, (np.array([1.0, 0.5, 0.7]) - [0.0, 0.0, 0.12]) / 0.13, rtol=1e-6
+    )
     assert step.wrench[2] == 2.0 and step.pose.shape == (7,) and step.action.shape == (6,)
     assert np.all(np.abs(step.cloud) <= 1.5)
     assert norms["spatula_1"]["scale"] == pytest.approx(1 / 0.13)

@@ -143,11 +143,11 @@ def test_evaluate_writes_the_paper_layout_report(trained: tuple[Path, Path], tmp
     report = evaluate(run, root, tmp_path / "report", FAST, progress=False, say=lambda _m: None)
     assert _digest(root) == before, "evaluation must not touch the recordings"
 
-    assert report["groups"] == ["train", "test", "unseen:spatula_5"]
+    assert report["groups"] == ["train", "test", "validation", "unseen:spatula_5"]
     assert report["methods"] == ["virdo", "wo_contact", "rigid"]
     assert report["ground_truth"] == ["sim"]
     objects = report["objects"]
-    assert objects["spatula_1"]["trajectories"]["train"] + objects["spatula_1"]["trajectories"]["test"] == 4
+    assert sum(objects["spatula_1"]["trajectories"][k] for k in ("train", "validation", "test")) == 4
     assert objects["spatula_5"]["unseen"] and objects["spatula_5"]["object_code_loss"]
     # every trajectory has 3 steps: 3 estimations and 2 predictions per method
     for method in report["methods"]:
@@ -181,10 +181,12 @@ def test_evaluate_writes_the_paper_layout_report(trained: tuple[Path, Path], tmp
         "w/o c_t",
     ):
         assert needle in md
-    assert (
-        f"{PAPER['table1']['spatula']['test', 'estimation'][0]:.3f}" in md
-    )  # the paper's number beside ours
-    assert "Test Obj. spatula_5" in format_main_tables(report)
+    # the comparison on the same steps comes first; the paper's real-robot figures follow, as context
+    assert md.index("VIRDO++ against its baselines") < md.index("the paper's real-robot figures")
+    assert f"{PAPER['table1']['spatula']['test', 'estimation'][0]:.3f}" in md
+    main = format_main_tables(report)
+    assert "Test Obj. spatula_5" in main and "rigid / VIRDO++" in main
+    assert main.index("against its baselines") < main.index("For context only")
     for png in ("reconstruction.png", "errors.png", "contact_line.png"):
         assert (out / png).stat().st_size > 10_000, png
         assert png in report["figures"]

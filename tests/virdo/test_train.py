@@ -57,8 +57,10 @@ def small_data():
     return synthetic_training_data(2, 2, 1, 3, surface_points=600, off_points=1200, cloud_points=150, seed=3)
 
 
-def _rows(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / METRICS_NAME).read_text().splitlines()]
+def _rows(run: Path, kind: str | None = None) -> list[dict]:
+    """The metrics lines of a run: optimizer steps (``kind=None``) or ``"validation"`` rows."""
+    rows = [json.loads(line) for line in (run / METRICS_NAME).read_text().splitlines()]
+    return [r for r in rows if r.get("kind") == kind]
 
 
 def test_presets_and_overrides() -> None:
@@ -105,11 +107,17 @@ def test_stage1_overfits_one_shape(tmp_path: Path) -> None:
     assert cd < 2.0, f"nominal Chamfer x1e3 = {cd:.3f} after 300 steps"
 
 
-def test_resume_gives_the_same_next_loss(tmp_path: Path, small_data) -> None:
+def test_resume_gives_the_same_next_loss(tmp_path: Path) -> None:
+    # with validation trajectories: validation (stage 1 and 2) and its best-weight restore resume exactly too
+    small_data = synthetic_training_data(
+        2, 2, 1, 3, surface_points=600, off_points=1200, cloud_points=150, seed=3, validation_trajectories=1
+    )
     cfg = TrainConfig.preset("tiny", SMALL)
     full = tmp_path / "full"
     train(small_data, cfg, full, "cpu")
     reference = _rows(full)
+    reference_val = _rows(full, "validation")
+    assert {r["stage"] for r in reference_val} == {1, 2} and len(reference_val) == 4
     n = len(reference)
     assert n > 6 and {r["stage"] for r in reference} == {1, 2}
 
@@ -130,7 +138,7 @@ def test_resume_gives_the_same_next_loss(tmp_path: Path, small_data) -> None:
     assert res.complete
     rows = _rows(run)
     assert [r["step"] for r in rows] == list(range(1, n + 1))
-    for a, b in zip(rows, reference, strict=True):
+    for a, b in zip(rows + _rows(run, "validation"), reference + reference_val, strict=True):
         for k in a:
             if k not in ("time_s", "points_per_s"):
                 assert a[k] == b[k], (a["step"], k)
