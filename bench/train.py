@@ -1,6 +1,8 @@
 """Benchmark of VIRDO++ training: query points per second (forward + backward + Adam step) at paper sizes.
 
-Run: ``python bench/train.py [--device cpu|cuda] [--stage 1|2|both] [--batch B] [--repeats N] [--threads T]``
+Run: ``python bench/train.py [--preset cpu,paper] [--device cpu|cuda] [--stage 1|2|both] [--batch B]
+[--repeats N] [--threads T]``: steps per second and query points per second of each preset at its own sizes
+(networks, points per step, horizon, batch; the paper preset with batch 1 on CPU).
 
 - Stage 1 step: ``B`` objects x (2000 on-surface + 20000 off-surface) points through O (3->256->256->256->1)
   with weights generated per object by Psi_o, L_nominal with the SDF-gradient normal term (double backward).
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import describe  # bench/machine.py
 
 from virdo.data import NominalSampler, TrainingData, WindowSampler, contact_index, synthetic_training_data
 from virdo.losses import chamfer_distance, dynamics_loss, nominal_loss
@@ -39,16 +42,26 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench_stage(stage: int, device: torch.device, batch: int, repeats: int, horizon: int) -> dict[str, float]:
-    """Median seconds and query points per second of one paper-size training step of ``stage``."""
-    cfg = TrainConfig.preset("paper").with_overrides({"horizon": horizon})
+def bench_stage(
+    stage: int,
+    device: torch.device,
+    batch: int,
+    repeats: int,
+    horizon: int | None = None,
+    preset: str = "paper",
+) -> dict[str, float]:
+    """Median seconds and query points per second of one training step of ``stage`` at ``preset``'s sizes
+    (networks, points per step, horizon; ``horizon`` overrides the preset's)."""
+    cfg = TrainConfig.preset(preset)
+    if horizon is not None:
+        cfg = cfg.with_overrides({"horizon": horizon})
+    horizon = cfg.horizon
     data = synthetic_training_data(
         4, 2, 0, horizon + 2, surface_points=4000, off_points=25000, cloud_points=3000, seed=0
     )
     rows = contact_index(data.train_trajectories)
     torch.manual_seed(0)
-    model_cfg = TrainConfig.preset("paper").model
-    model = Virdo(replace(model_cfg, num_objects=4, num_contact_latents=len(rows)), device=device)
+    model = Virdo(replace(cfg.model, num_objects=4, num_contact_latents=len(rows)), device=device)
     model.set_input_statistics(**data.input_statistics())
     model.set_stage(stage)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -155,9 +168,14 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     ap.add_argument("--stage", default="both", choices=["1", "2", "both"])
     ap.add_argument(
-        "--batch", type=int, default=None, help="objects / windows per step (default: 1 cpu, 4 cuda)"
+        "--preset",
+        default="cpu,paper",
+        help="comma-separated training presets to measure (default cpu,paper; also tiny)",
     )
-    ap.add_argument("--horizon", type=int, default=3, help="w of Eq. 2 (default 3: windows of 4 steps)")
+    ap.add_argument(
+        "--batch", type=int, default=None, help="objects / windows per step (default: the preset's)"
+    )
+    ap.add_argument("--horizon", type=int, default=None, help="w of Eq. 2 (default: the preset's)")
     ap.add_argument("--repeats", type=int, default=5, help="timed steps per stage (default 5)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--synthetic-chamfer", action="store_true", help="also run nominal_chamfer_report (tiny)")
@@ -169,7 +187,7 @@ def main() -> None:
         "then their nominal Chamfer x1e3",
     )
     ap.add_argument(
-        "--chamfer-preset", default="tiny", help="training preset for the Chamfer runs (tiny/paper)"
+        "--chamfer-preset", default="tiny", help="training preset for the Chamfer runs (tiny/cpu/paper)"
     )
     args = ap.parse_args()
     device = torch.device(args.device)
@@ -177,24 +195,27 @@ def main() -> None:
         raise SystemExit("--device cuda: CUDA is not available on this machine")
     if args.threads:
         torch.set_num_threads(args.threads)
-    batch = args.batch or (4 if device.type == "cuda" else 1)
-    name = (
-        torch.cuda.get_device_name(device)
-        if device.type == "cuda"
-        else f"CPU, {torch.get_num_threads()} threads"
-    )
-    print(f"VIRDO++ training step at paper sizes on {name} (batch {batch}, median of {args.repeats})")
-    for stage in (1, 2) if args.stage == "both" else (int(args.stage),):
-        r = bench_stage(stage, device, batch, args.repeats, args.horizon)
-        what = (
-            "objects x 22000 points" if stage == 1 else f"windows x {args.horizon + 1} steps x 22000 points"
-        )
-        extra = f", peak {r['peak_gib']:.1f} GiB" if "peak_gib" in r else ""
-        print(
-            f"  stage {stage}: {r['seconds'] * 1e3:8.1f} ms/step for {r['points']:,} query points "
-            f"({batch} {what}) -> {r['points_per_s'] / 1e3:8.1f} k points/s (fwd+bwd+Adam){extra}; "
-            f"batch sampling {r['sample_s'] * 1e3:.1f} ms"
-        )
+    print(describe())
+    for preset in [p.strip() for p in args.preset.split(",") if p.strip()]:
+        cfg = TrainConfig.preset(preset)
+        horizon = cfg.horizon if args.horizon is None else args.horizon
+        for stage in (1, 2) if args.stage == "both" else (int(args.stage),):
+            sc = cfg.stage1 if stage == 1 else cfg.stage2
+            batch = args.batch or sc.batch_size
+            if device.type == "cpu" and preset == "paper" and args.batch is None:
+                batch = 1  # paper-size activations of a 4-window batch need several GB
+            r = bench_stage(stage, device, batch, args.repeats, horizon, preset)
+            per = cfg.n_on + cfg.n_off
+            what = (
+                f"{batch} objects x {per}" if stage == 1 else f"{batch} windows x {horizon + 1} steps x {per}"
+            )
+            extra = f", peak {r['peak_gib']:.1f} GiB" if "peak_gib" in r else ""
+            print(
+                f"  {preset:5s} stage {stage}: {r['seconds'] * 1e3:8.1f} ms/step = {1 / r['seconds']:6.2f} "
+                f"steps/s for {r['points']:,} query points ({what}) -> {r['points_per_s'] / 1e3:7.1f} k "
+                f"points/s (fwd+bwd+Adam){extra}; batch sampling {r['sample_s'] * 1e3:.1f} ms",
+                flush=True,
+            )
     if args.sim_nominal is not None:
         data = sim_nominal_data(args.sim_nominal)
         print(f"sim nominal scans from {args.sim_nominal}: {', '.join(data.object_ids)}")

@@ -24,6 +24,7 @@ contain it. The network's SDF is trained as a clamped distance (|s| clipped at 0
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,7 +43,9 @@ __all__ = [
     "grid_coordinates",
     "grid_points",
     "marching_cubes",
+    "marching_cubes_at",
     "reconstruct",
+    "refined_volume",
     "sample_surface",
     "surface_points",
 ]
@@ -226,6 +229,108 @@ def marching_cubes(volume: np.ndarray, bound: float = 1.0, level: float = 0.0) -
     return Mesh(vertices=verts.astype(np.float64) - b, faces=faces.astype(np.int64))
 
 
+def _level_indices(r: int, factor: int) -> np.ndarray:
+    """Fine grid indices of a level ``factor`` times sparser: every ``factor``-th, plus the last one."""
+    return np.unique(np.r_[np.arange(0, r, factor), r - 1])
+
+
+def _upsample(values: np.ndarray, src: list[np.ndarray], dst: list[np.ndarray]) -> np.ndarray:
+    """Trilinear interpolation of ``values`` sampled at fine indices ``src[a]`` (per axis) onto ``dst[a]``."""
+    out = values
+    for ax in range(3):
+        s, d = src[ax], dst[ax]
+        cell = np.clip(np.searchsorted(s, d, side="right") - 1, 0, s.size - 2)
+        w = (d - s[cell]) / (s[cell + 1] - s[cell])
+        lo, hi = np.take(out, cell, axis=ax), np.take(out, cell + 1, axis=ax)
+        shape = [1, 1, 1]
+        shape[ax] = d.size
+        out = lo + (hi - lo) * w.reshape(shape)
+    return out
+
+
+def _near_cells(values: np.ndarray, limit: float) -> np.ndarray:
+    """Cells (between neighbouring samples) with a corner whose ``|value|`` is below ``limit``."""
+    small = np.abs(values) < limit
+    n = [k - 1 for k in values.shape]
+    near = np.zeros(n, dtype=bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            for dk in (0, 1):
+                near |= small[di : n[0] + di, dj : n[1] + dj, dk : n[2] + dk]
+    return near
+
+
+def _in_cells(cells: np.ndarray, src: list[np.ndarray], dst: list[np.ndarray]) -> np.ndarray:
+    """``(len(dst[0]), len(dst[1]), len(dst[2]))`` bool: the sample lies in (or on the border of) a marked
+    cell of the grid ``src``."""
+    inc = [
+        ((d[:, None] >= s[None, :-1]) & (d[:, None] <= s[None, 1:])).astype(np.float32)
+        for s, d in zip(src, dst, strict=True)
+    ]
+    hits = np.einsum("ia,jb,kc,abc->ijk", *inc, cells.astype(np.float32), optimize=True)
+    return hits > 0
+
+
+def refined_volume(
+    sdf_fn: SdfFn,
+    resolution: int,
+    bound: float = 1.0,
+    *,
+    factors: tuple[int, ...] = (8, 4, 2),
+    band: float = 1.5,
+    chunk: int = 65536,
+    device: torch.device | str = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """The SDF on the fine grid near its surface, refined level by level and cropped to where it can be.
+
+    Level 0 samples every ``factors[0]``-th fine index; every later level (``factors[1:]``, then the fine
+    grid) is sampled where a cell of the level before has a corner with ``|sdf|`` below ``band`` of its
+    diagonals, and interpolated trilinearly elsewhere (where the surface cannot be: for a distance function
+    a cell that holds the surface has every corner within one diagonal of it; ``band`` 1.5 leaves room for
+    a learned SDF whose gradient norm exceeds 1 by up to 50 %). Measured on a trained object module at
+    256 per axis: the same mesh as with band 2 or 1, from 330k SDF samples instead of 16.8M dense. The
+    volume covers only the bounding box of the level-0 cells that may hold the surface, so marching cubes
+    runs on a small part of the box at a fine resolution (the original VIRDO code meshes at 256 per axis).
+
+    Returns ``(volume, lo)``: the fine samples ``volume[i, j, k]`` at fine indices ``lo + (i, j, k)``.
+    Raises :class:`MeshError` when no cell may hold a surface.
+    """
+    r = _check_resolution(resolution)
+    b = _check_bound(bound)
+    if not factors or any(f < 2 for f in factors) or any(a % c for a, c in itertools.pairwise(factors)):
+        raise MeshError(f"factors must be integers >= 2, each dividing the one before, got {factors!r}")
+    h = 2.0 * b / (r - 1)
+    coords = grid_coordinates(r, b)
+    idx0 = _level_indices(r, factors[0])
+    pts = np.stack(np.meshgrid(coords[idx0], coords[idx0], coords[idx0], indexing="ij"), axis=-1)
+    v = _eval_points(sdf_fn, pts.reshape(-1, 3), chunk, device).reshape(idx0.size, idx0.size, idx0.size)
+    near = _near_cells(v, band * math.sqrt(3.0) * factors[0] * h)
+    if not near.any():
+        raise MeshError(
+            f"the SDF does not come near 0 inside the box (values in [{v.min():.4g}, {v.max():.4g}]): no "
+            "surface to mesh; an untrained or diverged network, or a shape outside [-1, 1]^3"
+        )
+    cells = np.argwhere(near)
+    c_lo, c_hi = cells.min(axis=0), cells.max(axis=0) + 1
+    lo, hi = idx0[c_lo], idx0[c_hi]
+    cur_idx = [idx0[c_lo[a] : c_hi[a] + 1] for a in range(3)]
+    cur = v[c_lo[0] : c_hi[0] + 1, c_lo[1] : c_hi[1] + 1, c_lo[2] : c_hi[2] + 1]
+    near = near[c_lo[0] : c_hi[0], c_lo[1] : c_hi[1], c_lo[2] : c_hi[2]]
+    for f in (*factors[1:], 1):
+        all_idx = _level_indices(r, f) if f > 1 else np.arange(r)
+        new_idx = [all_idx[(all_idx >= lo[a]) & (all_idx <= hi[a])] for a in range(3)]
+        new = _upsample(cur, cur_idx, new_idx)
+        mask = _in_cells(near, cur_idx, new_idx)
+        ii = np.nonzero(mask)
+        if ii[0].size:
+            p = np.stack([coords[new_idx[a][ii[a]]] for a in range(3)], axis=1)
+            new[ii] = _eval_points(sdf_fn, p, chunk, device)
+        if f > 1:  # interpolated samples lie in cells far from the surface: they never count as near
+            near = _near_cells(new, band * math.sqrt(3.0) * f * h)
+        cur, cur_idx = new, new_idx
+    return np.ascontiguousarray(cur), lo
+
+
 def reconstruct(
     sdf_fn: SdfFn,
     resolution: int = 128,
@@ -235,9 +340,38 @@ def reconstruct(
     device: torch.device | str = "cpu",
     coarse: int | None = None,
 ) -> Mesh:
-    """Marching cubes of ``sdf_fn`` over ``[-bound, bound]^3`` at ``resolution`` samples per axis."""
+    """Marching cubes of ``sdf_fn`` over ``[-bound, bound]^3`` at ``resolution`` samples per axis.
+
+    ``coarse=None`` (default): for ``resolution >= 128`` the SDF is sampled level by level near its surface
+    and meshed on the cropped fine volume (:func:`refined_volume`, levels 8, 4 and 2 times sparser), otherwise
+    :func:`evaluate_grid`'s two-level scheme; ``coarse=k`` forces that scheme with factor ``k`` (1: dense).
+    """
+    r = _check_resolution(resolution)
+    if coarse is None and r >= 128:
+        volume, lo = refined_volume(sdf_fn, r, bound, chunk=chunk, device=device)
+        mesh = marching_cubes_at(volume, lo, r, bound)
+        return mesh
     volume = evaluate_grid(sdf_fn, resolution, bound, chunk=chunk, device=device, coarse=coarse)
     return marching_cubes(volume, bound)
+
+
+def marching_cubes_at(volume: np.ndarray, lo: np.ndarray, resolution: int, bound: float = 1.0) -> Mesh:
+    """Marching cubes of a sub-volume of the fine grid whose first sample has fine indices ``lo``."""
+    from skimage import measure
+
+    b = _check_bound(bound)
+    v = np.asarray(volume, dtype=np.float64)
+    lo_v, hi_v = float(v.min()), float(v.max())
+    if v.ndim != 3 or min(v.shape) < 2 or not lo_v < 0.0 < hi_v:
+        raise MeshError(
+            f"the SDF does not cross 0 inside the box (values near the surface in [{lo_v:.4g}, "
+            f"{hi_v:.4g}]): no surface to mesh; an untrained or diverged network, or a shape outside "
+            "[-1, 1]^3"
+        )
+    h = 2.0 * b / (resolution - 1)
+    verts, faces, _, _ = measure.marching_cubes(v, level=0.0, spacing=(h, h, h), gradient_direction="descent")
+    origin = -b + h * np.asarray(lo, dtype=np.float64)
+    return Mesh(vertices=verts.astype(np.float64) + origin, faces=faces.astype(np.int64))
 
 
 def _triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

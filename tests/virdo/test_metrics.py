@@ -88,6 +88,41 @@ def test_coarse_to_fine_evaluation_equals_the_dense_one_near_the_surface() -> No
     assert np.array_equal(d2[np.abs(d2) < 0.1], s2[np.abs(d2) < 0.1])
 
 
+def _plate(centre: tuple[float, float, float], half: tuple[float, float, float], tilt: float = 0.0):
+    """Exact SDF of a box, turned by ``tilt`` (rad) about the x axis."""
+    c, h = torch.tensor(centre), torch.tensor(half)
+    rot = torch.tensor(Rotation.from_rotvec([tilt, 0.0, 0.0]).as_matrix(), dtype=torch.float32)
+
+    def sdf(x: torch.Tensor) -> torch.Tensor:
+        q = ((x - c) @ rot).abs() - h
+        return q.clamp_min(0).norm(dim=1) + q.max(dim=1).values.clamp_max(0)
+
+    return sdf
+
+
+def test_refined_cropped_meshing_equals_the_dense_one_and_resolves_a_thin_blade() -> None:
+    # a blade 0.012 thick: thinner than two steps of a 96 grid (0.021), resolved at 256 (0.0078)
+    sdf = _plate((0.1, -0.05, 0.2), (0.3, 0.006, 0.5), tilt=0.5)
+    calls = []
+    counted = lambda x: calls.append(x.shape[0]) or sdf(x)  # noqa: E731
+    for r in (129, 256):
+        calls.clear()
+        refined = mesh.reconstruct(counted, r)  # levels 8, 4, 2 times sparser, then the cropped fine grid
+        evaluated = sum(calls)
+        dense = mesh.reconstruct(sdf, r, coarse=1)
+        key = lambda m: np.sort(np.round(m.vertices, 9), axis=0)  # noqa: E731
+        assert refined.vertices.shape == dense.vertices.shape
+        assert np.allclose(key(refined), key(dense), atol=1e-7)
+        assert abs(refined.area() - dense.area()) < 1e-6 * dense.area()
+        assert evaluated < 0.1 * r**3  # the point of it: a small part of the dense grid's samples
+    true_area = 2 * (0.6 * 1.0 + 0.6 * 0.012 + 1.0 * 0.012)
+    assert abs(mesh.reconstruct(sdf, 256).area() - true_area) < 0.02 * true_area
+    # at 96 the blade falls between the samples: most of it is lost (the reason rig eval meshes at 256)
+    assert mesh.reconstruct(sdf, 96).area() < 0.8 * true_area
+    with pytest.raises(mesh.MeshError, match="does not come near 0"):
+        mesh.refined_volume(lambda x: torch.ones(x.shape[0]), 129)
+
+
 def test_surface_sampling_and_errors() -> None:
     centre = np.array([0.0, 0.2, 0.0])
     m = mesh.reconstruct(_sphere(tuple(centre), 0.5), resolution=40)
