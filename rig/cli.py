@@ -250,10 +250,27 @@ def eval_cmd(
         Path | None,
         typer.Option("--ablation", help="The w/o-c_t run (default: RUN/wo_contact when it exists)."),
     ] = None,
-    resolution: Annotated[int, typer.Option(help="Marching-cubes samples per axis over [-1, 1]^3.")] = 96,
+    resolution: Annotated[
+        int,
+        typer.Option(
+            help="Marching-cubes samples per axis over [-1, 1]^3 (256 as the original VIRDO code; "
+            "a blade thinner than two grid steps would show holes)."
+        ),
+    ] = 256,
     max_trajectories: Annotated[
         int | None, typer.Option(help="Evaluate at most this many trajectories per object and split.")
     ] = None,
+    train_trajectories: Annotated[
+        int | None,
+        typer.Option(help="Evaluate at most this many training trajectories per object (0: none)."),
+    ] = None,
+    validation: Annotated[
+        bool,
+        typer.Option(
+            "--validation",
+            help="Also evaluate the validation trajectories (report.json only, not in tables).",
+        ),
+    ] = False,
     object_code_steps: Annotated[
         int, typer.Option(help="Gradient steps to infer the object code of each unseen object.")
     ] = 500,
@@ -275,6 +292,8 @@ def eval_cmd(
         occlusion=occlusion,
         resolution=resolution,
         max_trajectories=max_trajectories,
+        train_trajectories=train_trajectories,
+        include_validation=validation,
         object_code_steps=object_code_steps,
     )
     out_dir = out or run / "report"

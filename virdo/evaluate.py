@@ -209,13 +209,15 @@ class EvalConfig:
     occlude_train: bool = False
     refine_points: int = 500
     surface_points: int = 5600
-    resolution: int = 96
+    resolution: int = 256
     contact_eps: float = 0.002
     contact_tolerance: float = 0.002
     contact_spacing: float = 0.01
     table_height: float = 0.0
     object_code_steps: int = 500
     max_trajectories: int | None = None
+    train_trajectories: int | None = None
+    include_validation: bool = False
     max_cloud_points: int = 4000
     figure_steps: int = 4
     seed: int = 0
@@ -240,6 +242,10 @@ class EvalConfig:
             integer(name, lo)
         if self.max_trajectories is not None:
             integer("max_trajectories", 1)
+        if self.train_trajectories is not None:
+            integer("train_trajectories", 0)
+        if not isinstance(self.include_validation, bool):
+            raise EvalError(f"include_validation must be true or false, got {self.include_validation!r}")
         if not (isinstance(self.gamma, int | float) and math.isfinite(self.gamma) and self.gamma >= 0):
             raise EvalError(f"--gamma must be a finite number >= 0, got {self.gamma!r}")
         if not (isinstance(self.explore, int | float) and 0.0 <= self.explore <= 1.0):
@@ -417,7 +423,12 @@ def load_trajectories(
             else:
                 fp = trajectory_fingerprint(TrajectoryData(steps))
                 split = "train" if fp in trained else "validation" if fp in validated else "test"
-            if cfg.max_trajectories is not None and per_split.get(split, 0) >= cfg.max_trajectories:
+            if split == "validation" and not cfg.include_validation:
+                continue
+            limit = cfg.max_trajectories
+            if split == "train" and cfg.train_trajectories is not None:
+                limit = cfg.train_trajectories if limit is None else min(limit, cfg.train_trajectories)
+            if limit is not None and per_split.get(split, 0) >= limit:
                 continue
             per_split[split] = per_split.get(split, 0) + 1
             out.append(EvalTrajectory(obj, ep, split, steps, truth, step_norm))

@@ -51,6 +51,7 @@ import json
 import math
 import os
 import random
+import re
 import sys
 import time
 import warnings
@@ -293,6 +294,9 @@ def _to_plain(obj: Any) -> Any:
     return obj
 
 
+_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
 def _merge(obj: Any, overrides: Mapping[str, Any], path: str) -> Any:
     if not isinstance(overrides, Mapping):
         raise ValueError(f"{path} must be a mapping of field names to values, got {type(overrides).__name__}")
@@ -306,6 +310,9 @@ def _merge(obj: Any, overrides: Mapping[str, Any], path: str) -> Any:
             changes[key] = _merge(current, value, f"{path}.{key}")
         elif isinstance(current, tuple) and isinstance(value, list | tuple):
             changes[key] = tuple(value)
+        elif isinstance(current, float) and isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
+            # YAML 1.1 (PyYAML) reads 3e4 or 1.0e-3 without a sign in the exponent as a string
+            changes[key] = float(value)
         else:
             changes[key] = value
     try:

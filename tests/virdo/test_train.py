@@ -63,6 +63,18 @@ def _rows(run: Path, kind: str | None = None) -> list[dict]:
     return [r for r in rows if r.get("kind") == kind]
 
 
+def test_yaml_numbers_without_an_exponent_sign_are_numbers() -> None:
+    # PyYAML (YAML 1.1) reads 3e4 and 1.0e-3 without a sign in the exponent as strings
+    import yaml
+
+    over = yaml.safe_load("weights: {min_correction: 3.0e4}\nstage2: {lr: 1e-3}\n")
+    assert over["weights"]["min_correction"] == "3.0e4"
+    cfg = TrainConfig.preset("cpu", over)
+    assert cfg.weights.min_correction == 3.0e4 and cfg.stage2.lr == 1e-3
+    with pytest.raises(ValueError, match="min_correction"):
+        TrainConfig.preset("cpu", {"weights": {"min_correction": "lots"}})
+
+
 def test_presets_and_overrides() -> None:
     paper = TrainConfig.preset("paper")
     assert (paper.n_on, paper.n_off) == (2000, 20000)
