@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocols.base import EpisodeContext, EpisodeOutcome, Protocol, measure_step
+from rig.geometry import press_orientation
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,6 @@ class NominalScan(Protocol):
     needs_contact = False
 
     def view_poses(self) -> list[np.ndarray]:
-        from drivers.sim.world import press_orientation
-
         p = self.params
         poses = []
         for roll in p.view_rolls:

@@ -26,6 +26,7 @@ from protocols.base import (
 )
 from rig import messages as m
 from rig.errors import DeviceError
+from rig.geometry import press_orientation
 
 
 @dataclass(frozen=True)
@@ -64,8 +65,6 @@ class SpatulaTableParams:
 def start_orientation(tilt: float, yaw: float) -> np.ndarray:
     """Wrist pointing down (flange z to -base z), tilted by ``tilt`` about the blade's width axis, then
     yawed: the sim's press orientation."""
-    from drivers.sim.world import press_orientation
-
     return press_orientation(tilt_rad=tilt, yaw_rad=yaw)
 
 

@@ -37,6 +37,7 @@ from rig import __version__, bus
 from rig import messages as m
 from rig.client import RigClient, SafetyMonitor
 from rig.config import RigConfig, load_config
+from rig.contract import session_protocol
 from rig.errors import BusTimeoutError, ConfigError, DeviceError, RecordingError, RigError, SafetyError
 
 
@@ -128,12 +129,6 @@ def load_normalization(nominal_episode: Path):
     return Normalization(float(meta["scale"]), np.array([float(v) for v in meta["offset"].split(",")]))
 
 
-def session_protocol(info: dict) -> str | None:
-    """The protocol name in a parsed session.yaml."""
-    proto = info.get("protocol")
-    return proto.get("name") if isinstance(proto, dict) else proto
-
-
 # --- the run --------------------------------------------------------------------------------------
 def default_object(cfg: RigConfig, protocol: Protocol) -> str:
     kind = getattr(protocol, "object_kind", "spatula")
@@ -216,7 +211,7 @@ def collect(
 
 
 def _check_resume(resume: Path, protocol: Protocol, object_id: str) -> tuple[Path, int]:
-    from rig.recorder import next_episode_index
+    from rig.recording import next_episode_index
 
     meta = resume / "session.yaml"
     if not meta.is_file():

@@ -20,6 +20,8 @@ from __future__ import annotations
 import difflib
 import os
 import re
+from collections.abc import Callable, Iterable
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -373,11 +375,20 @@ class RigConfig(_Model):
                         ("zenoh", "access_control", "command_hosts"),
                         f"must include {cn!r}, the host of the arm {name!r}, or the arm's node is blocked",
                     )
+        named = [n for n, o in self.objects.items() if o.sim_model is not None]
+        try:
+            known_models = sim_models() if named else []
+        except ConfigError as err:
+            raise _FieldError(("objects", named[0], "sim_model"), str(err)) from err
         for name, obj in self.objects.items():
-            if obj.sim_model is not None and obj.sim_model not in sim_models():
+            if obj.sim_model is not None and obj.sim_model not in known_models:
                 raise _FieldError(
                     ("objects", name, "sim_model"),
-                    f"unknown sim model {obj.sim_model!r}; known: {', '.join(sim_models())}",
+                    f"unknown sim model {obj.sim_model!r}; known: {', '.join(known_models)}"
+                    if known_models
+                    else f"names sim model {obj.sim_model!r}, but no simulated backend registered its "
+                    f"catalogue (entry point group {SIM_CATALOGUE_GROUP!r}): reinstall rig "
+                    "(`make setup` or `pip install -e .`)",
                 )
         return self
 
@@ -408,11 +419,38 @@ class RigConfig(_Model):
         return bool(self.devices) and all(d.backend == "sim" for d in self.devices.values())  # type: ignore[attr-defined]
 
 
-def sim_models() -> list[str]:
-    """Ids of the objects the simulated world can model (the sim catalogue)."""
-    from drivers.sim.catalogue import SPATULAS
+#: Entry-point group through which a simulated backend registers the object models it can mount
+#: (``pyproject.toml``: ``sim = "drivers.sim:object_models"``). The config layer imports no backend.
+SIM_CATALOGUE_GROUP = "rig.sim_catalogues"
+_SIM_CATALOGUES: dict[str, Callable[[], Iterable[str]]] = {}
 
-    return sorted([*SPATULAS, "bike_chain"])
+
+def register_sim_catalogue(name: str, models: Callable[[], Iterable[str]]) -> None:
+    """Register a simulated backend's catalogue: ``models()`` returns the ids a rig config may name as an
+    object's ``sim_model``. Installed backends register through the :data:`SIM_CATALOGUE_GROUP` entry point
+    (found on first use); this call registers one at run time (another simulator, a test)."""
+    _SIM_CATALOGUES[name] = models
+
+
+def _discover_sim_catalogues() -> None:
+    for ep in entry_points(group=SIM_CATALOGUE_GROUP):
+        if ep.name in _SIM_CATALOGUES:
+            continue
+        try:
+            _SIM_CATALOGUES[ep.name] = ep.load()
+        except Exception as err:  # a broken plugin is a clear error, not a traceback from inside pydantic
+            raise ConfigError(
+                f"the sim catalogue {ep.name!r} ({ep.value}) could not be loaded: {type(err).__name__}: {err}"
+            ) from err
+
+
+def sim_models() -> list[str]:
+    """Ids of the objects the registered simulated backends can model (their catalogues)."""
+    _discover_sim_catalogues()
+    found: set[str] = set()
+    for models in _SIM_CATALOGUES.values():
+        found.update(str(m) for m in models())
+    return sorted(found)
 
 
 # --- loading and error reporting ------------------------------------------------------------------------

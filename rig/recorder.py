@@ -1,6 +1,7 @@
 """Crash-safe MCAP recording: one file per episode, one folder per session, bytes copied from the bus.
 
-On-disk layout (the data contract is ``recordings/README.md``; every on-disk name lives in this module)::
+On-disk layout (the data contract is ``recordings/README.md``; every on-disk name is a constant of
+:mod:`rig.contract`, which this module and the readers import)::
 
     recordings/<YYYYmmdd-HHMMSS>_<protocol>_<object>/   one session (``new_session_dir``)
         session.yaml                                   rig config, protocol, seed, object, versions
@@ -34,9 +35,9 @@ plus whatever was still queued (the OS keeps what was written; ``fsync`` only ma
 the file I/O, flushes on time, counts gaps by envelope sequence per stream, and answers the stop handshake
 (:meth:`Recorder.end_episode` with the last sequence numbers the devices published).
 
-**Resume.** :func:`next_episode_index` (``rig collect --resume DIR``) returns one past the highest complete
-episode; an unfinished ``episode_NNNN.mcap`` is renamed ``episode_NNNN.interrupted.mcap`` (or
-``.interrupted-2.mcap``, ...), never overwritten or deleted, so the episode can be recorded again.
+**Resume** (``rig collect --resume DIR``) needs to tell finished files from unfinished ones, which is
+reading: it is :func:`rig.recording.next_episode_index`. This module never imports :mod:`rig.recording`
+(the reader imports the writer's chunk writer for recovery, so the dependency goes one way).
 """
 
 from __future__ import annotations
@@ -78,43 +79,35 @@ from mcap.records import (
 from rig import __version__
 from rig.bus import Keys, RawMessage, subscribe
 from rig.cdr import REGISTRY, encode, schema_of
+from rig.contract import (  # the on-disk names (re-exported: rig.recorder.TOPIC_STEPS etc. stay valid)
+    EPISODE_RE,
+    INTERRUPTED_RE,
+    META_EPISODE,
+    META_EPISODE_END,
+    META_RECOVERY,
+    META_SESSION,
+    PROFILE,
+    RECORDING_FORMAT,
+    RECOVERED_SUFFIX,
+    SESSION_FILE,
+    STATUS_ABORTED,
+    STATUS_COMPLETE,
+    TOPIC_NOMINAL,
+    TOPIC_STEPS,
+    TOPIC_TF,
+    TOPIC_TF_STATIC,
+    episode_filename,
+    episode_files,
+)
 from rig.errors import RecordingError
 from rig.messages import StepRecord, TFMessage, TransformStamped, WrenchSample
 
-# --- on-disk names ------------------------------------------------------------------------------------
-RECORDING_FORMAT = 1
-SESSION_FILE = "session.yaml"
-EPISODE_RE = re.compile(r"^episode_(\d{4,})\.mcap$")
-INTERRUPTED_RE = re.compile(r"^episode_(\d{4,})\.interrupted(?:-\d+)?\.mcap$")
-RECOVERED_SUFFIX = ".recovered.mcap"
-
-TOPIC_STEPS = "/steps"
-TOPIC_TF = "/tf"
-TOPIC_TF_STATIC = "/tf_static"
-TOPIC_NOMINAL = "/nominal"
-
-META_EPISODE = "episode"
-META_EPISODE_END = "episode_end"
-META_SESSION = "session"
-META_RECOVERY = "recovery"
-
-STATUS_COMPLETE = "complete"
-STATUS_ABORTED = "aborted"
-
-PROFILE = "ros2"
 DEFAULT_CHUNK_SIZE = 1 << 20
 DEFAULT_FLUSH_INTERVAL_S = 0.1
 DEFAULT_ZSTD_LEVEL = 1
 _COMPRESSIONS = ("zstd", "lz4", "none")
 _WRENCH_SCHEMA = schema_of(WrenchSample)
 _TAIL = struct.Struct("<II")  # WrenchSample v1 ends with uint32 status, uint32 lost_before
-
-
-def episode_filename(index: int) -> str:
-    """``episode_0003.mcap`` for index 3."""
-    if index < 0:
-        raise RecordingError(f"episode index must be >= 0, got {index}")
-    return f"episode_{index:04d}.mcap"
 
 
 def topic_for_key(key: str) -> str:
@@ -1457,75 +1450,6 @@ def load_session(session_dir: str | Path) -> dict[str, Any]:
     return doc
 
 
-# --- resume -----------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ResumePlan:
-    """Where a resumed session continues: ``next_index``, the complete episodes found, and the unfinished
-    files that were (or, with ``set_aside=False``, would be) renamed ``*.interrupted.mcap``."""
-
-    next_index: int
-    complete: tuple[int, ...]
-    set_aside: tuple[tuple[Path, Path], ...]
-
-
-def episode_files(session_dir: str | Path) -> dict[int, Path]:
-    """The ``episode_NNNN.mcap`` files of a folder by index (not the interrupted or recovered ones)."""
-    out = {}
-    for p in Path(session_dir).iterdir():
-        m = EPISODE_RE.match(p.name)
-        if m and p.is_file():
-            out[int(m.group(1))] = p
-    return dict(sorted(out.items()))
-
-
-def interrupted_name(path: Path) -> Path:
-    """A free name ``episode_NNNN.interrupted.mcap`` (then ``-2``, ``-3``, ...) next to ``path``."""
-    stem = path.name[: -len(".mcap")]
-    n = 1
-    while True:
-        cand = path.with_name(f"{stem}.interrupted.mcap" if n == 1 else f"{stem}.interrupted-{n}.mcap")
-        if not cand.exists():
-            return cand
-        n += 1
-
-
-def _rename_no_clobber(src: Path, dst: Path) -> None:
-    os.link(src, dst)  # fails if dst exists: nothing is ever overwritten
-    os.unlink(src)
-
-
-def resume_plan(session_dir: str | Path, *, set_aside: bool = True) -> ResumePlan:
-    """Plan (and with ``set_aside`` carry out) the continuation of a session; see
-    :func:`next_episode_index`."""
-    from rig.recording import UNFINISHED, UNREADABLE, episode_state
-
-    d = Path(session_dir)
-    load_session(d)
-    complete, unfinished = [], []
-    for idx, path in episode_files(d).items():
-        state = episode_state(path)
-        (unfinished if state in (UNFINISHED, UNREADABLE) else complete).append((idx, path))
-    next_index = max((i for i, _ in complete), default=-1) + 1
-    moves: list[tuple[Path, Path]] = []
-    for _idx, path in unfinished:
-        dst = interrupted_name(path)
-        if set_aside:
-            try:
-                _rename_no_clobber(path, dst)
-            except OSError as err:
-                raise RecordingError(f"cannot set aside the unfinished {path} as {dst.name}: {err}") from err
-        moves.append((path, dst))
-    return ResumePlan(next_index, tuple(i for i, _ in complete), tuple(moves))
-
-
-def next_episode_index(session_dir: str | Path, *, set_aside: bool = True) -> int:
-    """The index ``rig collect --resume`` continues at: one past the highest complete (or aborted, i.e.
-    cleanly closed) episode. Unfinished ``episode_NNNN.mcap`` files are renamed
-    ``episode_NNNN.interrupted.mcap`` (never deleted or overwritten) unless ``set_aside`` is false, so the
-    index is free to record again. Raises :class:`RecordingError` for a folder that is not a session."""
-    return resume_plan(session_dir, set_aside=set_aside).next_index
-
-
 __all__ = [
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_FLUSH_INTERVAL_S",
@@ -1551,15 +1475,11 @@ __all__ = [
     "LiveStats",
     "McapChunkWriter",
     "Recorder",
-    "ResumePlan",
     "StreamStats",
     "episode_filename",
     "episode_files",
-    "interrupted_name",
     "load_session",
     "new_session_dir",
-    "next_episode_index",
-    "resume_plan",
     "software_versions",
     "static_frames_from_config",
     "topic_for_key",

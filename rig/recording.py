@@ -13,6 +13,11 @@ checked), the torn record at the tail is dropped, and the report says where and 
   :func:`format_info` for the text ``rig info`` prints.
 * :func:`recover`: rewrite an unfinished file into a complete, indexed ``<name>.recovered.mcap`` next to
   it; the original is never modified.
+* :func:`next_episode_index` / :func:`resume_plan`: where ``rig collect --resume DIR`` continues a session,
+  setting unfinished files aside as ``episode_NNNN.interrupted.mcap`` (renamed, never deleted).
+
+The shared names (file patterns, metadata keys, episode states) are in :mod:`rig.contract`; this module
+imports the writer (:mod:`rig.recorder`) for recovery, never the other way round.
 
 An unknown schema name or version raises :class:`~rig.errors.SchemaVersionError` naming the file and the
 channel. An unreadable file raises :class:`~rig.errors.RecordingError`.
@@ -35,34 +40,34 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from rig.cdr import decode, resolve, schema_version_in
-from rig.errors import RecordingError, SchemaVersionError
-from rig.messages import StepRecord
-from rig.recorder import (
+from rig.contract import (
+    ABORTED,
+    CLOSED,
+    COMPLETE,
     EPISODE_RE,
+    INTERRUPTED,
     INTERRUPTED_RE,
     META_EPISODE,
     META_EPISODE_END,
     META_RECOVERY,
     PROFILE,
+    RECOVERED,
     RECOVERED_SUFFIX,
     SESSION_FILE,
     STATUS_ABORTED,
     TOPIC_STEPS,
-    McapChunkWriter,
-    StreamStats,
-    load_session,
+    UNFINISHED,
+    UNREADABLE,
+    episode_files,
 )
+from rig.errors import RecordingError, SchemaVersionError
+from rig.messages import StepRecord
+from rig.recorder import McapChunkWriter, StreamStats, load_session
 
 MAGIC = b"\x89MCAP0\r\n"
 
-# Episode states reported by info():
-COMPLETE = "complete"  # closed cleanly, status complete
-ABORTED = "aborted"  # closed cleanly, status aborted (safety stop, exception, ...): see reason
-CLOSED = "closed"  # a complete MCAP without an episode_end record (not written by rig's recorder)
-UNFINISHED = "unfinished"  # no footer: the recording process died; readable up to its last closed chunk
-INTERRUPTED = "interrupted"  # an unfinished file set aside by `rig collect --resume`
-RECOVERED = "recovered"  # written by recover() from an unfinished file
-UNREADABLE = "unreadable"  # not an MCAP file, or nothing could be read
+# Episode states reported by info() (defined in rig.contract): COMPLETE, ABORTED, CLOSED, UNFINISHED,
+# INTERRUPTED, RECOVERED, UNREADABLE.
 
 
 class RecordedMessage(NamedTuple):
@@ -847,6 +852,63 @@ def recover(path: str | Path, out: str | Path | None = None) -> RecoveryResult:
     )
 
 
+# --- resume ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ResumePlan:
+    """Where a resumed session continues: ``next_index``, the complete episodes found, and the unfinished
+    files that were (or, with ``set_aside=False``, would be) renamed ``*.interrupted.mcap``."""
+
+    next_index: int
+    complete: tuple[int, ...]
+    set_aside: tuple[tuple[Path, Path], ...]
+
+
+def interrupted_name(path: Path) -> Path:
+    """A free name ``episode_NNNN.interrupted.mcap`` (then ``-2``, ``-3``, ...) next to ``path``."""
+    stem = path.name[: -len(".mcap")]
+    n = 1
+    while True:
+        cand = path.with_name(f"{stem}.interrupted.mcap" if n == 1 else f"{stem}.interrupted-{n}.mcap")
+        if not cand.exists():
+            return cand
+        n += 1
+
+
+def _rename_no_clobber(src: Path, dst: Path) -> None:
+    os.link(src, dst)  # fails if dst exists: nothing is ever overwritten
+    os.unlink(src)
+
+
+def resume_plan(session_dir: str | Path, *, set_aside: bool = True) -> ResumePlan:
+    """Plan (and with ``set_aside`` carry out) the continuation of a session; see
+    :func:`next_episode_index`."""
+    d = Path(session_dir)
+    load_session(d)
+    complete, unfinished = [], []
+    for idx, path in episode_files(d).items():
+        state = episode_state(path)
+        (unfinished if state in (UNFINISHED, UNREADABLE) else complete).append((idx, path))
+    next_index = max((i for i, _ in complete), default=-1) + 1
+    moves: list[tuple[Path, Path]] = []
+    for _idx, path in unfinished:
+        dst = interrupted_name(path)
+        if set_aside:
+            try:
+                _rename_no_clobber(path, dst)
+            except OSError as err:
+                raise RecordingError(f"cannot set aside the unfinished {path} as {dst.name}: {err}") from err
+        moves.append((path, dst))
+    return ResumePlan(next_index, tuple(i for i, _ in complete), tuple(moves))
+
+
+def next_episode_index(session_dir: str | Path, *, set_aside: bool = True) -> int:
+    """The index ``rig collect --resume`` continues at: one past the highest complete (or aborted, i.e.
+    cleanly closed) episode. Unfinished ``episode_NNNN.mcap`` files are renamed
+    ``episode_NNNN.interrupted.mcap`` (never deleted or overwritten) unless ``set_aside`` is false, so the
+    index is free to record again. Raises :class:`RecordingError` for a folder that is not a session."""
+    return resume_plan(session_dir, set_aside=set_aside).next_index
+
+
 __all__ = [
     "ABORTED",
     "CLOSED",
@@ -863,14 +925,18 @@ __all__ = [
     "InfoReport",
     "RecordedMessage",
     "RecoveryResult",
+    "ResumePlan",
     "ScanResult",
     "SessionInfo",
     "episode_info",
     "episode_state",
     "format_info",
     "info",
+    "interrupted_name",
     "iter_steps",
+    "next_episode_index",
     "read_episode",
     "recover",
     "recovered_path",
+    "resume_plan",
 ]

@@ -205,3 +205,45 @@ def test_transform_rotation_forms() -> None:
     raw["frames"]["camera_to_base"]["rpy"] = [0, 0, 1]
     with pytest.raises(ConfigError, match="either rpy or quaternion"):
         parse_config(raw, "x.yaml")
+
+
+def test_sim_models_come_from_the_registered_sim_catalogues(tmp_path: Path, monkeypatch) -> None:
+    import drivers.sim
+    import rig.config as rc
+    from drivers.sim.host import CHAIN_ID
+
+    assert drivers.sim.CHAIN_MODEL == CHAIN_ID
+    assert set(drivers.sim.object_models()) <= set(rc.sim_models()), "the sim backend's entry point"
+    assert "spatula_1" in rc.sim_models() and "bike_chain" in rc.sim_models()
+    monkeypatch.setattr(rc, "_SIM_CATALOGUES", dict(rc._SIM_CATALOGUES))
+    rc.register_sim_catalogue("kitchen", lambda: ["spoon_9"])
+    raw = minimal_raw_config()
+    raw["objects"] = {"spoon": {"kind": "spatula", "sim_model": "spoon_9"}}
+    assert load_config(write(tmp_path, raw)).objects["spoon"].sim_model == "spoon_9"
+
+
+def test_no_registered_sim_catalogue_is_a_clear_error(tmp_path: Path, monkeypatch) -> None:
+    import rig.config as rc
+
+    monkeypatch.setattr(rc, "_SIM_CATALOGUES", {})
+    monkeypatch.setattr(rc, "entry_points", lambda group: [])
+    raw = minimal_raw_config()
+    assert load_config(write(tmp_path, raw)).objects == {}, "no sim_model named: nothing to look up"
+    raw["objects"] = {"spoon": {"kind": "spatula", "sim_model": "spatula_1"}}
+    check_error(tmp_path, raw, "objects.spoon.sim_model", "no simulated backend registered", "make setup")
+
+
+def test_a_broken_sim_catalogue_plugin_is_a_clear_error(tmp_path: Path, monkeypatch) -> None:
+    import rig.config as rc
+
+    class Broken:
+        name, value = "broken", "nowhere:models"
+
+        def load(self):
+            raise ImportError("No module named 'nowhere'")
+
+    monkeypatch.setattr(rc, "_SIM_CATALOGUES", {})
+    monkeypatch.setattr(rc, "entry_points", lambda group: [Broken()])
+    raw = minimal_raw_config()
+    raw["objects"] = {"spoon": {"kind": "spatula", "sim_model": "spatula_1"}}
+    check_error(tmp_path, raw, "objects.spoon.sim_model", "'broken' (nowhere:models) could not be loaded")

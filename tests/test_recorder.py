@@ -41,13 +41,21 @@ from rig.recorder import (
     episode_filename,
     load_session,
     new_session_dir,
-    next_episode_index,
-    resume_plan,
     static_frames_from_config,
     topic_for_key,
     write_session_yaml,
 )
-from rig.recording import COMPLETE, INTERRUPTED, UNFINISHED, episode_state, info, read_episode, recover
+from rig.recording import (
+    COMPLETE,
+    INTERRUPTED,
+    UNFINISHED,
+    episode_state,
+    info,
+    next_episode_index,
+    read_episode,
+    recover,
+    resume_plan,
+)
 from tests.support import free_port, minimal_raw_config
 
 ROOT = Path(__file__).resolve().parents[1]

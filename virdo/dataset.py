@@ -31,6 +31,7 @@ import numpy as np
 import yaml
 from scipy.spatial import cKDTree
 
+from rig.contract import session_protocol
 from rig.errors import RecordingError
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
@@ -94,8 +95,6 @@ def find_sessions(root: Path) -> list[SessionRef]:
         rig_objects = (info.get("rig") or {}).get("objects") or {}
         split = (rig_objects.get(obj) or {}).get("split", "train")
         episodes = tuple(sorted(p for p in meta.parent.glob("episode_*.mcap") if p.name.count(".") == 1))
-        from rig.collect import session_protocol
-
         out.append(SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, episodes))
     return out
 

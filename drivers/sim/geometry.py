@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rig.geometry import rotation_about_axis  # one implementation, shared with the protocols
+
 if TYPE_CHECKING:
     import open3d as o3d
 
@@ -92,17 +94,6 @@ def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
         roll = 0.0
         yaw = float(np.arctan2(-R[0, 1], R[1, 1]))
     return roll, pitch, yaw
-
-
-def rotation_about_axis(axis: Sequence[float] | np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues rotation of ``angle`` radians about ``axis`` (any non-zero length)."""
-    a = np.asarray(axis, dtype=np.float64)
-    n = np.linalg.norm(a)
-    if a.shape != (3,) or n == 0.0:
-        raise ValueError(f"rotation axis must be a non-zero 3-vector, got {axis!r}")
-    a = a / n
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
 def rotation_between(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> np.ndarray:

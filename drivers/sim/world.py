@@ -27,7 +27,6 @@ from drivers.sim.geometry import (
     TriMesh,
     check_transform,
     make_transform,
-    rotation_about_axis,
     transform_points,
 )
 from drivers.sim.spatula import (
@@ -39,6 +38,7 @@ from drivers.sim.spatula import (
 )
 from drivers.sim.surfaces import Surface, Table
 from rig.errors import DeviceError
+from rig.geometry import PRESS_TILT_RAD, press_orientation  # shared with the protocols (re-exported)
 
 __all__ = [
     "DEFAULT_T_WRIST_SENSOR",
@@ -57,8 +57,6 @@ __all__ = [
 
 #: F/T sensor frame in the wrist (flange) frame: 33.3 mm along the flange axis (an ATI Gamma with its mount).
 DEFAULT_T_WRIST_SENSOR = make_transform(t=[0.0, 0.0, 0.0333])
-#: Default tilt of the tool axis from the downward vertical for pressing: the blade meets the table at 40 deg.
-PRESS_TILT_RAD = math.radians(50.0)
 
 
 @dataclass(frozen=True)
@@ -298,19 +296,6 @@ class SpatulaWorld:
 # ------------------------------------------------------------------------------------------------------------
 # Force-controlled helpers
 # ------------------------------------------------------------------------------------------------------------
-
-
-def press_orientation(
-    tilt_rad: float = PRESS_TILT_RAD, roll_rad: float = 0.0, yaw_rad: float = -math.pi / 2
-) -> np.ndarray:
-    """``R_base_wrist`` for pressing: the wrist z axis down (pi about base x), tilted by ``tilt_rad`` about
-    the blade's width axis (the tool axis then makes ``tilt_rad`` with the downward vertical), rolled by
-    ``roll_rad`` about the tool axis, and turned by ``yaw_rad`` about base z. The default yaw (-90 deg) leans
-    the tool towards +x, so the blade's top face looks at the default scanner (``drivers.sim.scanner``)."""
-    R = rotation_about_axis([0.0, 0.0, 1.0], yaw_rad) @ rotation_about_axis(
-        [1.0, 0.0, 0.0], math.pi + tilt_rad
-    )
-    return R @ rotation_about_axis([0.0, 0.0, 1.0], roll_rad)
 
 
 def _lowest(world: SpatulaWorld, T_base_wrist: np.ndarray) -> tuple[float, np.ndarray]:
