@@ -173,8 +173,19 @@ def train_cmd(
             help="Also train the w/o-c_t ablation (no contact latent) into RUN/wo_contact/ for rig eval.",
         ),
     ] = False,
+    include_aborted: Annotated[
+        bool,
+        typer.Option(
+            "--include-aborted",
+            help="Also train on aborted episodes (stopped early; their steps up to the stop). "
+            "Default: complete episodes only.",
+        ),
+    ] = False,
 ) -> None:
     """Train VIRDO++ on recorded sessions: stage 1 (object module), then stage 2 (dynamics).
+
+    Only complete episodes are read (aborted ones with --include-aborted; unfinished ones never), and
+    it says how many it skipped and why.
 
     Example: ``rig collect --protocol spatula_table`` then ``rig train recordings/``. Multi-GPU:
     ``torchrun --nproc_per_node=4 $(which rig) train recordings/ --device cuda --preset paper``
@@ -183,7 +194,7 @@ def train_cmd(
 
     import yaml
 
-    from virdo.dataset import build_training_data, write_split
+    from virdo.dataset import DatasetOptions, build_training_data, read_split, write_split
     from virdo.evaluate import ABLATION_DIR
     from virdo.train import PRESETS, TrainConfig, train
 
@@ -205,10 +216,14 @@ def train_cmd(
         cfg = TrainConfig.preset(preset, overrides)
     except ValueError as err:
         raise RigError(f"--config {config}: {err}") from err
-    dataset, normalization = build_training_data(data, say=lambda msg: typer.echo(msg, err=True))
+    if resume is not None and not include_aborted:
+        include_aborted = bool((read_split(resume) or {}).get("include_aborted", False))  # as the run began
+    dataset, normalization = build_training_data(
+        data, DatasetOptions(include_aborted=include_aborted), say=lambda msg: typer.echo(msg, err=True)
+    )
     run_dir = resume or out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{preset}"
     if resume is None:
-        write_split(run_dir, dataset, data)
+        write_split(run_dir, dataset, data, include_aborted=include_aborted)
     result = train(dataset, cfg, run_dir, device, resume=resume is not None, normalization=normalization)
     typer.echo(
         f"train: done, {result.global_step} steps; run folder {result.run_dir} "

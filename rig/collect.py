@@ -102,7 +102,12 @@ def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus
 
 # --- nominal scans --------------------------------------------------------------------------------
 def find_nominal(out_dir: Path, object_id: str) -> Path | None:
-    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir``."""
+    """The newest complete nominal_scan episode of ``object_id`` in the sessions of ``out_dir`` (newest by
+    the session's ``created`` time, then by episode index). Aborted, unfinished or unreadable scans are
+    never picked: an older complete one is, or none."""
+    from rig.contract import COMPLETE, episode_files
+    from rig.recording import episode_state
+
     if not out_dir.is_dir():
         return None
     found = []
@@ -112,10 +117,10 @@ def find_nominal(out_dir: Path, object_id: str) -> Path | None:
         except yaml.YAMLError:
             continue
         if session_protocol(info) == "nominal_scan" and info.get("object") == object_id:
-            ep = meta.parent / "episode_0000.mcap"
-            if ep.is_file():
-                found.append((str(info.get("created", "")), ep))
-    return max(found)[1] if found else None
+            for index, ep in episode_files(meta.parent).items():
+                if episode_state(ep) == COMPLETE:
+                    found.append((str(info.get("created", "")), str(meta.parent), index, ep))
+    return max(found)[3] if found else None
 
 
 def load_normalization(nominal_episode: Path):
@@ -188,11 +193,19 @@ def collect(
                 if protocol.needs_contact:
                     nominal = find_nominal(out, object_id)
                     if nominal is None:
-                        say(f"collect: no nominal scan of {object_id} in {out}/: running nominal_scan first")
+                        say(
+                            f"collect: no complete nominal scan of {object_id} in {out}/: "
+                            "running nominal_scan first"
+                        )
                         nominal_protocol = get_protocol("nominal_scan").from_overrides({})
-                        nominal_session = _run_session(
-                            run, nominal_protocol, object_id, None, 0, 1
-                        ).session_dir
+                        scanned = _run_session(run, nominal_protocol, object_id, None, 0, 1)
+                        nominal_session = scanned.session_dir
+                        if scanned.aborted:
+                            why, kept = scanned.aborted[0]["aborted"], scanned.aborted[0]["file"]
+                            raise RecordingError(
+                                f"the nominal scan of {object_id} was aborted ({why}); its file {kept} is "
+                                "kept; nothing else was recorded"
+                            )
                         nominal = nominal_session / "episode_0000.mcap"
                     normalization = load_normalization(nominal)
                 if resume is None:

@@ -13,6 +13,11 @@ clearly on the inner side: :data:`INSIDE_COS`). This is exact near the surface a
 away from it for the tools we scan; the nominal cloud has normals on both faces of a thin blade
 (``nominal_scan`` shows both and merges them apart), so the sign flips correctly across it.
 
+Only complete episodes are read (``episode_end`` status ``complete``; :func:`rig.recording.episode_state`):
+aborted ones only with ``include_aborted`` (``rig train --include-aborted``), unfinished, unreadable and
+foreign files never; :func:`build_training_data` says how many it left out and why. A nominal scan is
+always a complete one.
+
 Trajectories (episodes) are split 9:1 into train/test per object, in episode order after a seeded shuffle
 (the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the rig config) are excluded.
 A cache (``<recordings>/.virdo_cache/<key>.pkl``, keyed on the files' paths, sizes and modification times
@@ -31,7 +36,15 @@ import numpy as np
 import yaml
 from scipy.spatial import cKDTree
 
-from rig.contract import session_protocol
+from rig.contract import (
+    ABORTED,
+    CLOSED,
+    COMPLETE,
+    UNFINISHED,
+    UNREADABLE,
+    episode_files,
+    session_protocol,
+)
 from rig.errors import RecordingError
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
@@ -50,7 +63,8 @@ INSIDE_COS = 0.1
 
 @dataclass(frozen=True)
 class DatasetOptions:
-    """How recordings become training data."""
+    """How recordings become training data. ``include_aborted``: also read aborted episodes (closed
+    cleanly but stopped early; their steps up to the stop are valid), which are left out by default."""
 
     n_off_near: int = 20000
     n_off_uniform: int = 10000
@@ -59,20 +73,38 @@ class DatasetOptions:
     seed: int = 0
     max_cloud_points: int = 4000
     include_test_objects: bool = False
+    include_aborted: bool = False
+
+
+#: Why an ``episode_NNNN.mcap`` file is left out (its state, :func:`rig.recording.episode_state`).
+SKIP_REASONS = {
+    ABORTED: "aborted (stopped early; pass --include-aborted to keep them)",
+    UNFINISHED: "unfinished (the recording process died; `rig info --recover` makes a readable copy)",
+    CLOSED: "closed without an episode_end record (not written by rig's recorder)",
+    UNREADABLE: "unreadable (not an MCAP file)",
+}
 
 
 @dataclass(frozen=True)
 class SessionRef:
+    """A session folder: its protocol and object, the object's split in the rig config (``train``/``test``),
+    the episodes a dataset reads (complete ones, and aborted ones with ``include_aborted``) and the
+    ``episode_NNNN.mcap`` files it leaves out, each with its state."""
+
     path: Path
     protocol: str
     object_id: str
     split: str
     episodes: tuple[Path, ...]
+    skipped: tuple[tuple[Path, str], ...] = ()
 
 
-def find_sessions(root: Path) -> list[SessionRef]:
+def find_sessions(root: Path, *, include_aborted: bool = False) -> list[SessionRef]:
     """Every session folder under ``root``, at any depth (``root`` itself may be one; hidden folders are
-    skipped), with its complete episodes."""
+    skipped), with its complete episodes (and aborted ones with ``include_aborted``). Unfinished,
+    unreadable and foreign files are never read: they are listed in :attr:`SessionRef.skipped`."""
+    from rig.recording import episode_state
+
     root = Path(root)
     if not root.is_dir():
         raise RecordingError(f"{root}: no such folder; record with `rig collect` first")
@@ -94,9 +126,31 @@ def find_sessions(root: Path) -> list[SessionRef]:
         obj = info.get("object")
         rig_objects = (info.get("rig") or {}).get("objects") or {}
         split = (rig_objects.get(obj) or {}).get("split", "train")
-        episodes = tuple(sorted(p for p in meta.parent.glob("episode_*.mcap") if p.name.count(".") == 1))
-        out.append(SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, episodes))
+        keep, skipped = [], []
+        for ep in episode_files(meta.parent).values():
+            state = episode_state(ep)
+            if state == COMPLETE or (state == ABORTED and include_aborted):
+                keep.append(ep)
+            else:
+                skipped.append((ep, state))
+        out.append(
+            SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, tuple(keep), tuple(skipped))
+        )
     return out
+
+
+def describe_skipped(sessions: list[SessionRef]) -> str | None:
+    """One line on the episodes :func:`find_sessions` left out, by reason, e.g. ``skipped 3 of 12 episode(s):
+    2 aborted (...), 1 unfinished (...)``; ``None`` when none was."""
+    skipped = [(p, st) for s in sessions for p, st in s.skipped]
+    if not skipped:
+        return None
+    total = len(skipped) + sum(len(s.episodes) for s in sessions)
+    counts: dict[str, int] = {}
+    for _p, st in skipped:
+        counts[st] = counts.get(st, 0) + 1
+    parts = [f"{n} {SKIP_REASONS.get(st, st)}" for st, n in sorted(counts.items())]
+    return f"skipped {len(skipped)} of {total} episode file(s): " + ", ".join(parts)
 
 
 CONTACT_PROTOCOLS = ("spatula_table", "wok", "bike_chain")
@@ -107,15 +161,19 @@ def sort_sessions(
 ) -> tuple[dict[str, Path], dict[str, list[Path]], dict[str, str]]:
     """``(nominal, contact, splits)`` of some sessions: per object its nominal_scan episode, its contact
     episodes in trajectory order (trajectory ``k`` of an object is ``contact[object][k]``), and its split
-    (``train``/``test`` as the rig config named it)."""
+    (``train``/``test`` as the rig config named it). A nominal scan is always a complete episode, also with
+    ``include_aborted`` (an aborted scan has no merged cloud)."""
+    from rig.recording import episode_state
+
     nominal: dict[str, Path] = {}
     contact: dict[str, list[Path]] = {}
     splits: dict[str, str] = {}
     for s in sessions:
         splits[s.object_id] = s.split
         if s.protocol == "nominal_scan":
-            if s.episodes:
-                nominal[s.object_id] = s.episodes[0]
+            complete = [ep for ep in s.episodes if episode_state(ep) == COMPLETE]
+            if complete:
+                nominal[s.object_id] = complete[0]
         elif s.protocol in CONTACT_PROTOCOLS:
             contact.setdefault(s.object_id, []).extend(s.episodes)
     return nominal, {k: sorted(v) for k, v in contact.items()}, splits
@@ -236,12 +294,15 @@ def build_training_data(
 
     opts = opts or DatasetOptions()
     root = Path(root)
-    sessions = find_sessions(root)
+    sessions = find_sessions(root, include_aborted=opts.include_aborted)
     if not sessions:
         raise RecordingError(
             f"{root}: no recordings (no session folder with a session.yaml); "
             "record some with `rig collect --protocol spatula_table`"
         )
+    skipped = describe_skipped(sessions)
+    if skipped is not None:
+        say(f"dataset: {skipped}")
     cache = root / CACHE_DIR / f"{_cache_key(sessions, opts)}.pkl"
     if use_cache and cache.is_file():
         with cache.open("rb") as f:
@@ -274,6 +335,12 @@ def build_training_data(
             if steps:
                 trajectories.append(steps)
         if not trajectories:
+            left_out = [st for se in sessions if se.object_id == obj for _p, st in se.skipped]
+            if not contact[obj] and left_out:
+                raise RecordingError(
+                    f"{root}: object {obj!r} has no complete episode ({len(left_out)} skipped: "
+                    f"{', '.join(sorted(set(left_out)))}); pass --include-aborted to train on aborted ones"
+                )
             raise RecordingError(f"{root}: object {obj!r}: its episodes hold no steps")
         if obj in nominal:
             p, n, scale, offset = load_nominal(nominal[obj])
@@ -304,9 +371,10 @@ def build_training_data(
 SPLIT_FILE = "dataset.json"
 
 
-def write_split(run_dir: Path, data: TrainingData, root: Path) -> Path:
+def write_split(run_dir: Path, data: TrainingData, root: Path, *, include_aborted: bool = False) -> Path:
     """Record which trajectories a run trains on: ``<run_dir>/dataset.json`` with the recordings folder, the
-    object ids and per object the :func:`trajectory_fingerprint` of its train and test trajectories."""
+    object ids, whether aborted episodes were read (``include_aborted``: ``rig eval`` reads the same) and per
+    object the :func:`trajectory_fingerprint` of its train and test trajectories."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ids = [o.object_id for o in data.objects]
@@ -314,7 +382,12 @@ def write_split(run_dir: Path, data: TrainingData, root: Path) -> Path:
     for name, trajs in (("train", data.train_trajectories), ("test", data.test_trajectories)):
         for t in trajs:
             split[name].setdefault(ids[t.object_index], []).append(trajectory_fingerprint(t))
-    doc = {"recordings": str(Path(root).resolve()), "objects": ids, **split}
+    doc = {
+        "recordings": str(Path(root).resolve()),
+        "objects": ids,
+        "include_aborted": bool(include_aborted),
+        **split,
+    }
     path = run_dir / SPLIT_FILE
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=1) + "\n")

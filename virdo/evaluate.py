@@ -64,6 +64,7 @@ from rig.processing import TOOL_UP_WRIST, Normalization, bottom_band_mask
 from virdo.data import StepData, TrajectoryData
 from virdo.dataset import (
     build_training_data,
+    describe_skipped,
     find_sessions,
     load_nominal,
     read_split,
@@ -360,12 +361,16 @@ def load_trajectories(
     say: Callable[[str], None] = print,
 ) -> tuple[dict[str, EvalObject], list[EvalTrajectory]]:
     """Every contact trajectory under ``recordings`` with ground truth, split as the module doc says."""
-    sessions = find_sessions(Path(recordings))
+    include_aborted = bool((split_doc or {}).get("include_aborted", False))  # as the run was trained
+    sessions = find_sessions(Path(recordings), include_aborted=include_aborted)
     if not sessions:
         raise RecordingError(
             f"{recordings}: no recordings (no session folder with a session.yaml); record test trajectories "
             "with `rig collect --protocol spatula_table`"
         )
+    skipped = describe_skipped(sessions)
+    if skipped is not None:
+        say(f"eval: {skipped}")
     nominal, contact, splits = sort_sessions(sessions)
     if not contact:
         raise RecordingError(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +11,9 @@ import pytest
 from rig import messages as m
 from rig.errors import RecordingError, SchemaVersionError
 from rig.recorder import TOPIC_NOMINAL, TOPIC_STEPS, EpisodeWriter, write_session_yaml
+from rig.recording import episode_state, iter_steps
 from tests.support import box_cloud, cloud_message, minimal_raw_config
-from virdo.dataset import DatasetOptions, build_training_data
+from virdo.dataset import DatasetOptions, build_training_data, find_sessions, sort_sessions
 
 OPTS = DatasetOptions(n_off_near=500, n_off_uniform=200, max_cloud_points=200)
 
@@ -97,12 +99,92 @@ def test_object_without_nominal_scan(tmp_path: Path) -> None:
         build_training_data(root, OPTS)
 
 
-def test_truncated_mcap_is_read_up_to_its_last_chunk_and_garbage_is_refused(tmp_path: Path) -> None:
+def _odd_episode(
+    session: Path, index: int, steps: int = 2, *, fz: float = 7.0, status: str = "aborted"
+) -> Path:
+    """An episode with ``steps`` steps of force ``fz``, closed as ``status``, one chunk per step."""
+    rng = np.random.default_rng(index)
+    path = session / f"episode_{index:04d}.mcap"
+    w = EpisodeWriter(path, {"protocol": "spatula_table"}, chunk_size=1024)
+    for s in range(steps):
+        p, n = box_cloud(rng, 400)
+        rec = m.StepRecord(
+            m.Header.now("wrist"),
+            "spatula_1",
+            index,
+            s,
+            m.Pose.from_matrix(np.eye(4)),
+            np.full(6, 0.01),
+            np.full(6, 0.009),
+            m.Wrench.from_array([0, 0, fz, 0, 0, 0]),
+            50,
+            cloud=cloud_message(p, n),
+            norm_scale=1 / 0.13,
+            norm_offset=np.array([0.0, 0.0, 0.12]),
+        )
+        w.write(TOPIC_STEPS, rec)
+    w.close(status=status, reason="safety: force 31 N over safety.max_force_n" if status == "aborted" else "")
+    return path
+
+
+def test_only_complete_episodes_are_read_and_the_rest_is_counted(tmp_path: Path) -> None:
+    root = make_recordings(tmp_path / "rec", episodes=4)
+    session = next(root.glob("*_spatula_table_*"))
+    _odd_episode(session, 4)
+    unfinished = _odd_episode(session, 5, steps=4, fz=9.0, status="complete")
+    whole = unfinished.read_bytes()
+    unfinished.write_bytes(whole[: len(whole) * 2 // 3])  # a crash mid-episode: the head of a file, no footer
+    (session / "episode_0006.mcap").write_bytes(b"this is not an mcap file at all")
+    assert episode_state(unfinished) == "unfinished" and len(list(iter_steps(unfinished))) >= 1
+    said: list[str] = []
+    data, _ = build_training_data(root, OPTS, say=said.append)
+    assert len(data.train_trajectories) + len(data.test_trajectories) == 4, "the four complete episodes only"
+    line = next(x for x in said if "skipped" in x)
+    assert "skipped 3 of 8 episode file(s)" in line, line
+    assert "1 aborted" in line and "--include-aborted" in line, line
+    assert "1 unfinished" in line and "1 unreadable" in line, line
+    wrenches = {
+        float(st.wrench[2]) for t in data.train_trajectories + data.test_trajectories for st in t.steps
+    }
+    assert 7.0 not in wrenches and 9.0 not in wrenches, "no step of the aborted or the unfinished episode"
+    said.clear()
+    data, _ = build_training_data(root, replace(OPTS, include_aborted=True), say=said.append)
+    trajs = data.train_trajectories + data.test_trajectories
+    assert len(trajs) == 5 and any(st.wrench[2] == 7.0 for t in trajs for st in t.steps)
+    assert not any(st.wrench[2] == 9.0 for t in trajs for st in t.steps)
+    assert "skipped 2 of 8" in next(x for x in said if "skipped" in x), "unfinished and unreadable stay out"
+    assert unfinished.read_bytes() == whole[: len(whole) * 2 // 3], "nothing is changed on disk"
+
+
+def test_an_object_with_only_aborted_episodes_says_so(tmp_path: Path) -> None:
+    root = make_recordings(tmp_path / "rec", episodes=0)
+    _odd_episode(next(root.glob("*_spatula_table_*")), 0)
+    with pytest.raises(
+        RecordingError, match=r"'spatula_1'.*no complete episode.*1 skipped.*--include-aborted"
+    ):
+        build_training_data(root, OPTS, say=lambda *_: None)
+    data, _ = build_training_data(root, replace(OPTS, include_aborted=True), say=lambda *_: None)
+    assert len(data.train_trajectories) == 1
+
+
+def test_an_aborted_nominal_scan_is_never_the_nominal_shape(tmp_path: Path) -> None:
     root = make_recordings(tmp_path / "rec")
-    ep = next(root.glob("*_spatula_table_*/episode_0003.mcap"))
-    ep.write_bytes(b"this is not an mcap file at all")
-    with pytest.raises(RecordingError, match=r"episode_0003\.mcap"):
-        build_training_data(root, OPTS, use_cache=False)
+    newer = root / "20260101-000050_nominal_scan_spatula_1"
+    newer.mkdir()
+    write_session_yaml(
+        newer,
+        rig_config=minimal_raw_config("test"),
+        protocol="nominal_scan",
+        parameters={},
+        seed=0,
+        object_id="spatula_1",
+    )
+    w = EpisodeWriter(newer / "episode_0000.mcap", {"protocol": "nominal_scan"})
+    w.close(status="aborted", reason="safety: stopped")
+    for include in (False, True):
+        sessions = find_sessions(root, include_aborted=include)
+        nominal, _, _ = sort_sessions(sessions)
+        assert nominal["spatula_1"].parent.name == "20260101-000000_nominal_scan_spatula_1"
 
 
 def test_unknown_schema_version(tmp_path: Path) -> None:
@@ -118,3 +200,43 @@ def test_unknown_schema_version(tmp_path: Path) -> None:
     )
     with pytest.raises(SchemaVersionError, match="version 9"):
         build_training_data(root, OPTS, use_cache=False)
+
+
+def test_rig_train_says_what_it_skipped_and_include_aborted_reaches_the_dataset(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from rig.cli import app
+
+    root = make_recordings(tmp_path / "rec", episodes=0)
+    _odd_episode(next(root.glob("*_spatula_table_*")), 0)
+    res = CliRunner().invoke(app, ["train", str(root), "--preset", "tiny", "--out", str(tmp_path / "run")])
+    assert res.exit_code != 0 and isinstance(res.exception, RecordingError)
+    assert "dataset: skipped 1 of 2 episode file(s): 1 aborted" in res.output, res.output
+    assert "--include-aborted" in str(res.exception)
+    assert not (tmp_path / "run").exists(), "nothing is written before the dataset is there"
+    # --include-aborted reaches the dataset and the run's dataset.json (training itself stubbed out here)
+    import json
+    from types import SimpleNamespace
+
+    import virdo.train
+
+    seen = []
+
+    def fake_train(data, cfg, run_dir, device, resume=False, normalization=None):
+        seen.append(data)
+        return SimpleNamespace(global_step=0, run_dir=run_dir)
+
+    monkeypatch.setattr(virdo.train, "train", fake_train)
+    run = tmp_path / "run"
+    res = CliRunner().invoke(
+        app, ["train", str(root), "--preset", "tiny", "--out", str(run), "--include-aborted"]
+    )
+    assert res.exit_code == 0, res.output
+    assert len(seen[0].train_trajectories) == 1
+    assert json.loads((run / "dataset.json").read_text())["include_aborted"] is True
+    res = CliRunner().invoke(app, ["train", str(root), "--preset", "tiny", "--resume", str(run)])
+    assert res.exit_code == 0 and len(seen[1].train_trajectories) == 1, (
+        "a resumed run reads what it began with"
+    )

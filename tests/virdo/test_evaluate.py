@@ -362,3 +362,36 @@ def test_a_damaged_dataset_json_is_a_clear_error(trained: tuple[Path, Path], tmp
     with pytest.raises(RecordingError, match="not a rig dataset split"):
         evaluate(bad, root, tmp_path / "out", FAST, progress=False, say=lambda _m: None)
     assert not (tmp_path / "out" / "report.json").exists()
+
+
+def test_eval_reads_complete_episodes_and_aborted_ones_as_the_run_did(tmp_path: Path) -> None:
+    root = make_eval_recordings(tmp_path / "rec", truth=False, unseen=False)
+    session = next(root.glob("a/*_spatula_table_*"))
+    w = EpisodeWriter(session / "episode_0004.mcap", {"protocol": "spatula_table"})
+    p, n = box_cloud(np.random.default_rng(4), 400)
+    w.write(
+        TOPIC_STEPS,
+        m.StepRecord(
+            m.Header.now("wrist"),
+            "spatula_1",
+            4,
+            0,
+            m.Pose.from_matrix(T_BASE_WRIST),
+            np.full(6, 0.01),
+            np.full(6, 0.01),
+            m.Wrench.from_array([0, 0, 3.0, 0, 0, 0]),
+            50,
+            cloud=cloud_message(p, n),
+            norm_scale=SCALE,
+            norm_offset=OFFSET,
+            in_contact=True,
+        ),
+    )
+    w.close(status="aborted", reason="safety: stopped")
+    said: list[str] = []
+    doc = {"train": {}, "test": {}, "include_aborted": False}
+    _, trajs = load_trajectories(root, ["spatula_1"], doc, FAST, say=said.append)
+    assert len(trajs) == 4 and all(t.episode.name != "episode_0004.mcap" for t in trajs)
+    assert any("eval: skipped 1 of 6 episode file(s): 1 aborted" in x for x in said), said
+    _, trajs = load_trajectories(root, ["spatula_1"], {**doc, "include_aborted": True}, FAST, say=said.append)
+    assert len(trajs) == 5

@@ -1,0 +1,55 @@
+"""The parts of `rig collect` that need no devices: which nominal scan a contact session is normalized by."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from rig.collect import find_nominal, load_normalization
+from rig.recorder import TOPIC_NOMINAL, EpisodeWriter, write_session_yaml
+from tests.support import box_cloud, cloud_message, minimal_raw_config
+
+
+def nominal_session(
+    root: Path, name: str, created: str, *, status: str | None = "complete", scale=7.5
+) -> Path:
+    """A nominal_scan session ``name`` made at ``created``; its episode closed as ``status`` (None: the
+    process died, no footer)."""
+    d = root / name
+    d.mkdir(parents=True)
+    write_session_yaml(
+        d,
+        rig_config=minimal_raw_config(),
+        protocol="nominal_scan",
+        parameters={},
+        seed=0,
+        object_id="spatula_1",
+    )
+    doc = yaml.safe_load((d / "session.yaml").read_text())
+    doc["created"] = created
+    (d / "session.yaml").write_text(yaml.safe_dump(doc))
+    path = d / "episode_0000.mcap"
+    w = EpisodeWriter(path, {"protocol": "nominal_scan"}, chunk_size=1024)
+    w.write(TOPIC_NOMINAL, cloud_message(*box_cloud(np.random.default_rng(0), 500)))
+    w.write_metadata("normalization", {"scale": repr(scale), "offset": "0.0,0.0,0.12"})
+    w.close(status=status or "complete", reason="safety: stopped" if status == "aborted" else "")
+    if status is None:
+        whole = path.read_bytes()
+        path.write_bytes(whole[: len(whole) // 2])
+    return path
+
+
+def test_find_nominal_takes_the_newest_complete_scan(tmp_path: Path) -> None:
+    older = nominal_session(tmp_path, "a_nominal_scan_spatula_1", "2026-01-01T10:00:00.000Z", scale=7.0)
+    assert find_nominal(tmp_path, "spatula_1") == older
+    nominal_session(tmp_path, "b_nominal_scan_spatula_1", "2026-01-02T10:00:00.000Z", status="aborted")
+    nominal_session(tmp_path, "c_nominal_scan_spatula_1", "2026-01-03T10:00:00.000Z", status=None)
+    assert find_nominal(tmp_path, "spatula_1") == older, "an aborted or unfinished scan is never picked"
+    assert load_normalization(older).scale == 7.0
+    newest = nominal_session(tmp_path, "d_nominal_scan_spatula_1", "2026-01-04T10:00:00.000Z", scale=8.0)
+    assert find_nominal(tmp_path, "spatula_1") == newest
+    assert (
+        find_nominal(tmp_path, "spatula_2") is None and find_nominal(tmp_path / "nope", "spatula_1") is None
+    )
