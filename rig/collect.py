@@ -5,8 +5,10 @@ The flow for one call (see :func:`collect`):
 1. load the rig config and the protocol (YAML defaults, then ``--episodes``/``--steps``);
 2. reach the devices over Zenoh; on the simulated rig start them in a ``rig up`` child process when they
    are not alive yet, and stop them at the end;
-3. for a contact protocol, find the object's nominal scan in the output folder, or run ``nominal_scan``
-   first (and say so): its normalization is used for every step;
+3. for a contact protocol, find the object's newest complete nominal scan in the output folder (with
+   ``--resume``: the one the session named), or run ``nominal_scan`` first (and say so): its normalization
+   is used for every step, and its content hash is recorded with the session and every episode, so
+   training uses exactly that scan;
 4. make a new session folder (or continue one with ``--resume``), write ``session.yaml``, and record each
    episode while the protocol runs, with the safety monitor always on.
 
@@ -101,15 +103,15 @@ def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus
 
 
 # --- nominal scans --------------------------------------------------------------------------------
-def find_nominal(out_dir: Path, object_id: str) -> Path | None:
-    """The newest complete nominal_scan episode of ``object_id`` in the sessions of ``out_dir`` (newest by
+def nominal_scans(out_dir: Path, object_id: str) -> list[Path]:
+    """The complete nominal_scan episodes of ``object_id`` in the sessions of ``out_dir``, oldest first (by
     the session's ``created`` time, then by episode index). Aborted, unfinished or unreadable scans are
-    never picked: an older complete one is, or none."""
+    never among them."""
     from rig.contract import COMPLETE, episode_files
     from rig.recording import episode_state
 
     if not out_dir.is_dir():
-        return None
+        return []
     found = []
     for meta in out_dir.glob("*/session.yaml"):
         try:
@@ -120,7 +122,47 @@ def find_nominal(out_dir: Path, object_id: str) -> Path | None:
             for index, ep in episode_files(meta.parent).items():
                 if episode_state(ep) == COMPLETE:
                     found.append((str(info.get("created", "")), str(meta.parent), index, ep))
-    return max(found)[3] if found else None
+    return [ep for *_key, ep in sorted(found)]
+
+
+def find_nominal(out_dir: Path, object_id: str) -> Path | None:
+    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir`` (:func:`nominal_scans`):
+    an aborted newer scan never hides an older complete one."""
+    scans = nominal_scans(out_dir, object_id)
+    return scans[-1] if scans else None
+
+
+def nominal_reference(nominal_episode: Path, out_dir: Path) -> dict[str, str]:
+    """What a contact session records about the nominal scan that normalizes it: ``{"sha256": ..., "episode":
+    ...}`` (:func:`rig.recording.nominal_sha256`; the path relative to ``out_dir`` where it is inside)."""
+    from rig.recording import nominal_sha256
+
+    try:
+        rel = str(nominal_episode.resolve().relative_to(out_dir.resolve()))
+    except ValueError:
+        rel = str(nominal_episode)
+    return {"sha256": nominal_sha256(nominal_episode), "episode": rel}
+
+
+def _resumed_nominal(session_dir: Path, object_id: str) -> Path | None:
+    """The nominal scan a resumed contact session was normalized by (``extra.nominal.sha256`` of its
+    session.yaml), looked up among the scans next to it; ``None`` for a session that recorded none."""
+    from rig.contract import SESSION_NOMINAL, session_extra
+    from rig.recording import nominal_sha256
+
+    info = yaml.safe_load((session_dir / "session.yaml").read_text()) or {}
+    ref = session_extra(info).get(SESSION_NOMINAL)
+    if not isinstance(ref, dict) or not ref.get("sha256"):
+        return None
+    for ep in reversed(nominal_scans(session_dir.parent, object_id)):
+        if nominal_sha256(ep) == ref["sha256"]:
+            return ep
+    raise RecordingError(
+        f"--resume {session_dir}: its steps were normalized by the nominal scan {ref.get('episode')} "
+        f"(sha256 {str(ref['sha256'])[:12]}...), which is not a complete nominal_scan episode in "
+        f"{session_dir.parent}/; put that session back next to it (a new scan would normalize the new "
+        "episodes differently)"
+    )
 
 
 def load_normalization(nominal_episode: Path):
@@ -190,8 +232,10 @@ def collect(
             try:
                 normalization = None
                 nominal_session = None
+                nominal_ref = None
                 if protocol.needs_contact:
-                    nominal = find_nominal(out, object_id)
+                    nominal = _resumed_nominal(session_dir, object_id) if resume is not None else None
+                    nominal = nominal or find_nominal(out, object_id)
                     if nominal is None:
                         say(
                             f"collect: no complete nominal scan of {object_id} in {out}/: "
@@ -208,10 +252,11 @@ def collect(
                             )
                         nominal = nominal_session / "episode_0000.mcap"
                     normalization = load_normalization(nominal)
+                    nominal_ref = nominal_reference(nominal, out)
                 if resume is None:
                     session_dir, start_index = None, 0
                 result = _run_session(
-                    run, protocol, object_id, session_dir, start_index, n_episodes, normalization
+                    run, protocol, object_id, session_dir, start_index, n_episodes, normalization, nominal_ref
                 )
                 result.nominal_session = nominal_session
             finally:
@@ -264,8 +309,14 @@ def _run_session(
     start_index: int,
     n_episodes: int,
     normalization=None,
+    nominal_ref: dict[str, str] | None = None,
 ) -> CollectResult:
-    """Record episodes ``start_index .. n_episodes - 1`` of ``protocol`` into a (new) session folder."""
+    """Record episodes ``start_index .. n_episodes - 1`` of ``protocol`` into a (new) session folder.
+    ``nominal_ref`` (:func:`nominal_reference`) names the nominal scan behind ``normalization``: it goes
+    into session.yaml (``extra.nominal``) and every episode's metadata (``nominal_sha256``,
+    ``nominal_episode``)."""
+    from rig.contract import EPISODE_NOMINAL_EPISODE, EPISODE_NOMINAL_SHA256, EPISODE_SPLIT, SESSION_NOMINAL
+
     cfg, client, monitor, watcher = run.cfg, run.client, run.monitor, run.watcher
     seed, out, stop, progress, say = run.seed, run.out, run.stop, run.progress, run.say
     from rig.processing import Normalization, ProcessingError, normalization_from_nominal
@@ -286,8 +337,20 @@ def _run_session(
             parameters=protocol.params_dict(),
             seed=seed,
             object_id=object_id,
-            extra={"software_version": __version__, "rig_config_file": str(cfg.source)},
+            extra={
+                "software_version": __version__,
+                "rig_config_file": str(cfg.source),
+                **({SESSION_NOMINAL: dict(nominal_ref)} if nominal_ref else {}),
+            },
         )
+    episode_meta: dict[str, str] = {}
+    if nominal_ref:
+        episode_meta |= {
+            EPISODE_NOMINAL_SHA256: nominal_ref["sha256"],
+            EPISODE_NOMINAL_EPISODE: nominal_ref["episode"],
+        }
+    if isinstance(getattr(protocol.params, "split", None), str):  # the protocol's own split (bike_chain)
+        episode_meta[EPISODE_SPLIT] = protocol.params.split
     result = CollectResult(session_dir)
     if cfg.is_simulated:
         client.mount(object_id, protocol.surface)
@@ -330,7 +393,14 @@ def _run_session(
             monitor.clear()
             rng = np.random.default_rng([seed, episode])
             recorder.start_episode(
-                episode, {"protocol": protocol.name, "object": object_id, "episode": episode, "seed": seed}
+                episode,
+                {
+                    "protocol": protocol.name,
+                    "object": object_id,
+                    "episode": episode,
+                    "seed": seed,
+                    **episode_meta,
+                },
             )
             norm = normalization if normalization is not None else Normalization(1.0, np.zeros(3))
 

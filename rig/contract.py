@@ -38,6 +38,20 @@ META_SESSION = "session"
 META_RECOVERY = "recovery"
 META_NORMALIZATION = "normalization"
 
+#: Key of the ``episode`` record with the split a protocol recorded (``train``/``test``: ``bike_chain``'s grid
+#: or random positions); protocols without one record none. It decides train/test in training; the 9:1 split
+#: applies only to episodes without it. ``session.yaml`` holds it as ``protocol.parameters.split``.
+EPISODE_SPLIT = "split"
+SPLITS = ("train", "test")
+
+#: Keys of the ``episode`` record that say which nominal scan a contact session's steps were normalized
+#: by: ``nominal_sha256`` (:func:`rig.recording.nominal_sha256` of that nominal_scan episode) and
+#: ``nominal_episode`` (its path relative to the recordings folder, for the message when it is missing).
+#: ``session.yaml`` holds the same as ``extra.nominal: {sha256, episode}``.
+EPISODE_NOMINAL_SHA256 = "nominal_sha256"
+EPISODE_NOMINAL_EPISODE = "nominal_episode"
+SESSION_NOMINAL = "nominal"
+
 # --- episode statuses (``episode_end.status``) -------------------------------------------------------------
 STATUS_COMPLETE = "complete"
 STATUS_ABORTED = "aborted"
@@ -69,6 +83,19 @@ def episode_files(session_dir: str | Path) -> dict[int, Path]:
     return dict(sorted(out.items()))
 
 
+def session_extra(info: dict[str, Any]) -> dict[str, Any]:
+    """The ``extra`` map of a parsed ``session.yaml`` (``{}`` if none)."""
+    extra = info.get("extra")
+    return extra if isinstance(extra, dict) else {}
+
+
+def session_parameters(info: dict[str, Any]) -> dict[str, Any]:
+    """The protocol parameters in a parsed ``session.yaml`` (``protocol.parameters``; ``{}`` if none)."""
+    proto = info.get("protocol")
+    params = proto.get("parameters") if isinstance(proto, dict) else None
+    return params if isinstance(params, dict) else {}
+
+
 def session_protocol(info: dict[str, Any]) -> str | None:
     """The protocol name in a parsed ``session.yaml`` (``protocol.name``; a bare string in early files)."""
     proto = info.get("protocol")
@@ -79,7 +106,10 @@ __all__ = [
     "ABORTED",
     "CLOSED",
     "COMPLETE",
+    "EPISODE_NOMINAL_EPISODE",
+    "EPISODE_NOMINAL_SHA256",
     "EPISODE_RE",
+    "EPISODE_SPLIT",
     "INTERRUPTED",
     "INTERRUPTED_RE",
     "META_EPISODE",
@@ -92,6 +122,8 @@ __all__ = [
     "RECOVERED",
     "RECOVERED_SUFFIX",
     "SESSION_FILE",
+    "SESSION_NOMINAL",
+    "SPLITS",
     "STATUS_ABORTED",
     "STATUS_COMPLETE",
     "TOPIC_NOMINAL",
@@ -102,5 +134,7 @@ __all__ = [
     "UNREADABLE",
     "episode_filename",
     "episode_files",
+    "session_extra",
+    "session_parameters",
     "session_protocol",
 ]

@@ -25,6 +25,7 @@ channel. An unreadable file raises :class:`~rig.errors.RecordingError`.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -55,6 +56,7 @@ from rig.contract import (
     RECOVERED_SUFFIX,
     SESSION_FILE,
     STATUS_ABORTED,
+    TOPIC_NOMINAL,
     TOPIC_STEPS,
     UNFINISHED,
     UNREADABLE,
@@ -852,6 +854,24 @@ def recover(path: str | Path, out: str | Path | None = None) -> RecoveryResult:
     )
 
 
+# --- nominal scans ---------------------------------------------------------------------------------------
+def nominal_sha256(path: str | Path) -> str:
+    """The content hash of a nominal_scan episode: SHA-256 (hex) of the CDR bytes of its last ``/nominal``
+    message, the merged cloud its normalization was computed from. The same for any copy of the file,
+    different for every scan (the cloud's header carries its time). A contact session records it
+    (``nominal_sha256``) so training uses exactly the nominal shape its steps were normalized by."""
+    ep = read_episode(path)
+    data = None
+    for msg in ep.messages([TOPIC_NOMINAL]):
+        data = msg.data
+    if data is None:
+        raise RecordingError(
+            f"{ep.path}: no {TOPIC_NOMINAL} cloud; it is not a finished nominal_scan episode "
+            "(re-run `rig collect --protocol nominal_scan`)"
+        )
+    return hashlib.sha256(data).hexdigest()
+
+
 # --- resume ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ResumePlan:
@@ -935,6 +955,7 @@ __all__ = [
     "interrupted_name",
     "iter_steps",
     "next_episode_index",
+    "nominal_sha256",
     "read_episode",
     "recover",
     "recovered_path",

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from rig.collect import find_nominal, load_normalization
@@ -53,3 +54,40 @@ def test_find_nominal_takes_the_newest_complete_scan(tmp_path: Path) -> None:
     assert (
         find_nominal(tmp_path, "spatula_2") is None and find_nominal(tmp_path / "nope", "spatula_1") is None
     )
+
+
+def test_a_resumed_session_keeps_the_nominal_scan_it_named(tmp_path: Path) -> None:
+    from rig.collect import _resumed_nominal, nominal_reference
+    from rig.errors import RecordingError
+    from rig.recording import nominal_sha256
+
+    named = nominal_session(tmp_path, "a_nominal_scan_spatula_1", "2026-01-01T10:00:00.000Z", scale=7.0)
+    nominal_session(tmp_path, "b_nominal_scan_spatula_1", "2026-01-02T10:00:00.000Z", scale=8.0)
+    ref = nominal_reference(named, tmp_path)
+    assert ref == {"sha256": nominal_sha256(named), "episode": "a_nominal_scan_spatula_1/episode_0000.mcap"}
+    session = tmp_path / "c_spatula_table_spatula_1"
+    session.mkdir()
+    write_session_yaml(
+        session,
+        rig_config=minimal_raw_config(),
+        protocol="spatula_table",
+        parameters={},
+        seed=0,
+        object_id="spatula_1",
+        extra={"nominal": ref},
+    )
+    assert _resumed_nominal(session, "spatula_1") == named, "not the newest scan: the one the session named"
+    (tmp_path / "a_nominal_scan_spatula_1").rename(tmp_path.parent / "moved_away")
+    with pytest.raises(RecordingError, match=r"normalized by the nominal scan a_nominal_scan_spatula_1.*put"):
+        _resumed_nominal(session, "spatula_1")
+    legacy = tmp_path / "d_spatula_table_spatula_1"
+    legacy.mkdir()
+    write_session_yaml(
+        legacy,
+        rig_config=minimal_raw_config(),
+        protocol="spatula_table",
+        parameters={},
+        seed=0,
+        object_id="x",
+    )
+    assert _resumed_nominal(legacy, "spatula_1") is None, "an older session: collect looks the scan up"

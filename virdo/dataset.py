@@ -18,8 +18,11 @@ aborted ones only with ``include_aborted`` (``rig train --include-aborted``), un
 foreign files never; :func:`build_training_data` says how many it left out and why. A nominal scan is
 always a complete one.
 
-Trajectories (episodes) are split 9:1 into train/test per object, in episode order after a seeded shuffle
-(the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the rig config) are excluded.
+A split the protocol recorded decides train/test (``bike_chain``: the grid is ``train``, ``--split test``'s
+random positions ``test``; the episode's ``split`` metadata, else the session's
+``protocol.parameters.split``). Trajectories without one are split 9:1 into train/test per object, in episode
+order after a seeded shuffle (the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the
+rig config) are excluded.
 A cache (``<recordings>/.virdo_cache/<key>.pkl``, keyed on the files' paths, sizes and modification times
 and the options) makes a second run start fast.
 """
@@ -40,9 +43,18 @@ from rig.contract import (
     ABORTED,
     CLOSED,
     COMPLETE,
+    EPISODE_NOMINAL_EPISODE,
+    EPISODE_NOMINAL_SHA256,
+    EPISODE_SPLIT,
+    META_EPISODE,
+    META_NORMALIZATION,
+    SESSION_NOMINAL,
+    SPLITS,
     UNFINISHED,
     UNREADABLE,
     episode_files,
+    session_extra,
+    session_parameters,
     session_protocol,
 )
 from rig.errors import RecordingError
@@ -97,6 +109,8 @@ class SessionRef:
     split: str
     episodes: tuple[Path, ...]
     skipped: tuple[tuple[Path, str], ...] = ()
+    nominal_sha256: str | None = None  # the nominal scan session.yaml says normalized it (extra.nominal)
+    protocol_split: str | None = None  # the split the protocol recorded (protocol.parameters.split)
 
 
 def find_sessions(root: Path, *, include_aborted: bool = False) -> list[SessionRef]:
@@ -133,8 +147,25 @@ def find_sessions(root: Path, *, include_aborted: bool = False) -> list[SessionR
                 keep.append(ep)
             else:
                 skipped.append((ep, state))
+        ref = session_extra(info).get(SESSION_NOMINAL)
+        sha = str(ref["sha256"]) if isinstance(ref, dict) and ref.get("sha256") else None
+        protocol_split = session_parameters(info).get("split")
+        if protocol_split is not None and protocol_split not in SPLITS:
+            raise RecordingError(
+                f"{meta}: protocol.parameters.split is {protocol_split!r}; "
+                f"it must be one of {', '.join(SPLITS)}"
+            )
         out.append(
-            SessionRef(meta.parent, str(session_protocol(info)), str(obj), split, tuple(keep), tuple(skipped))
+            SessionRef(
+                meta.parent,
+                str(session_protocol(info)),
+                str(obj),
+                split,
+                tuple(keep),
+                tuple(skipped),
+                sha,
+                protocol_split,
+            )
         )
     return out
 
@@ -158,25 +189,151 @@ CONTACT_PROTOCOLS = ("spatula_table", "wok", "bike_chain")
 
 def sort_sessions(
     sessions: list[SessionRef],
-) -> tuple[dict[str, Path], dict[str, list[Path]], dict[str, str]]:
-    """``(nominal, contact, splits)`` of some sessions: per object its nominal_scan episode, its contact
-    episodes in trajectory order (trajectory ``k`` of an object is ``contact[object][k]``), and its split
-    (``train``/``test`` as the rig config named it). A nominal scan is always a complete episode, also with
-    ``include_aborted`` (an aborted scan has no merged cloud)."""
+) -> tuple[dict[str, list[Path]], dict[str, list[Path]], dict[str, str]]:
+    """``(nominal, contact, splits)`` of some sessions: per object its complete nominal_scan episodes (the
+    candidates :func:`resolve_nominal` picks from; also with ``include_aborted`` only complete ones: an
+    aborted scan has no merged cloud), its contact episodes in trajectory order (trajectory ``k`` of an
+    object is ``contact[object][k]``), and its split (``train``/``test`` as the rig config named it)."""
     from rig.recording import episode_state
 
-    nominal: dict[str, Path] = {}
+    nominal: dict[str, list[Path]] = {}
     contact: dict[str, list[Path]] = {}
     splits: dict[str, str] = {}
     for s in sessions:
         splits[s.object_id] = s.split
         if s.protocol == "nominal_scan":
-            complete = [ep for ep in s.episodes if episode_state(ep) == COMPLETE]
-            if complete:
-                nominal[s.object_id] = complete[0]
+            scans = [ep for ep in s.episodes if episode_state(ep) == COMPLETE]
+            nominal.setdefault(s.object_id, []).extend(scans)
         elif s.protocol in CONTACT_PROTOCOLS:
             contact.setdefault(s.object_id, []).extend(s.episodes)
     return nominal, {k: sorted(v) for k, v in contact.items()}, splits
+
+
+#: Contact protocols whose steps are normalized without a nominal scan (a fixed box around the object's
+#: reach, recorded with every step): the chain has no undeformed shape to scan.
+NO_NOMINAL_PROTOCOLS = ("bike_chain",)
+
+
+def needs_nominal(episodes: list[Path], sessions: list[SessionRef]) -> bool:
+    """Whether contact ``episodes`` were normalized by a nominal scan (not only ``bike_chain`` ones)."""
+    protocols = {s.path: s.protocol for s in sessions}
+    return any(protocols.get(ep.parent) not in NO_NOMINAL_PROTOCOLS for ep in episodes)
+
+
+def recorded_split(episode: Path, session: SessionRef | None) -> str | None:
+    """The split a protocol recorded for a contact episode: its ``episode`` record's ``split``, else its
+    session's ``protocol.parameters.split``; ``None`` where none was recorded (then the 9:1 split decides)."""
+    found = _episode_record(episode).get(EPISODE_SPLIT) or (session.protocol_split if session else None)
+    if found is not None and found not in SPLITS:
+        raise RecordingError(f"{episode}: recorded split {found!r}; it must be one of {', '.join(SPLITS)}")
+    return found
+
+
+def _episode_record(episode: Path) -> dict[str, str]:
+    from rig.recording import read_episode
+
+    return read_episode(episode).meta(META_EPISODE) or {}
+
+
+def _normalization_of_steps(episode: Path) -> tuple[float, np.ndarray] | None:
+    from rig.recording import iter_steps
+
+    for rec in iter_steps(episode):
+        return float(rec.norm_scale), np.asarray(rec.norm_offset, dtype=float)
+    return None
+
+
+def _normalization_of_scan(scan: Path) -> tuple[float, np.ndarray] | None:
+    from rig.recording import read_episode
+
+    norm = read_episode(scan).meta(META_NORMALIZATION)
+    if norm is None:
+        return None
+    return float(norm["scale"]), np.array([float(v) for v in str(norm["offset"]).split(",")])
+
+
+def same_normalization(a: tuple[float, np.ndarray] | None, b: tuple[float, np.ndarray] | None) -> bool:
+    """Two ``(scale, offset)`` pairs are the same normalization (up to float64 text round trips)."""
+    if a is None or b is None:
+        return False
+    return bool(
+        np.isclose(a[0], b[0], rtol=1e-12, atol=0.0) and np.allclose(a[1], b[1], rtol=0.0, atol=1e-12)
+    )
+
+
+def resolve_nominal(
+    object_id: str, scans: list[Path], episodes: list[Path], sessions: list[SessionRef], root: Path
+) -> Path:
+    """The one nominal scan of ``object_id`` that normalized its contact ``episodes``, among the complete
+    nominal_scan episodes ``scans`` under ``root``.
+
+    Each contact episode records the content hash of its nominal scan (``nominal_sha256`` in its
+    ``episode`` record and its session.yaml, :func:`rig.recording.nominal_sha256`): exactly that scan is
+    used. Episodes recorded before rig recorded the hash are matched by the normalization their steps carry.
+    Raises :class:`RecordingError` when the episodes name different scans (an object scanned twice, each scan
+    normalizing some sessions), when the scan they name is not under ``root``, or when no scan (or more than
+    one different scan) matches an older episode's normalization."""
+    from rig.recording import nominal_sha256
+
+    by_dir = {s.path: s for s in sessions}
+    hashes: dict[Path, str] = {}
+
+    def digest(scan: Path) -> str:
+        if scan not in hashes:
+            hashes[scan] = nominal_sha256(scan)
+        return hashes[scan]
+
+    named: dict[str, list[Path]] = {}  # hash -> the episodes that name it
+    where: dict[str, str] = {}  # hash -> the path an episode recorded for it
+    for ep in episodes:
+        record = _episode_record(ep)
+        session = by_dir.get(ep.parent)
+        sha = record.get(EPISODE_NOMINAL_SHA256) or (session.nominal_sha256 if session else None)
+        if sha:
+            where.setdefault(sha, record.get(EPISODE_NOMINAL_EPISODE, "(path not recorded)"))
+        else:  # recorded before the hash was: the scan whose normalization its steps carry
+            norm = _normalization_of_steps(ep)
+            if norm is None:
+                continue  # no steps: nothing was normalized
+            matches = sorted(
+                {digest(sc) for sc in scans if same_normalization(_normalization_of_scan(sc), norm)}
+            )
+            if not matches:
+                raise RecordingError(
+                    f"{ep}: no complete nominal scan of {object_id!r} under {root} has the normalization its "
+                    f"steps carry (scale {norm[0]:.6g}, offset {np.round(norm[1], 6).tolist()}); copy the "
+                    "nominal_scan session it was recorded with into the recordings folder"
+                )
+            if len(matches) > 1:
+                raise RecordingError(
+                    f"{ep}: {len(matches)} different nominal scans of {object_id!r} under {root} have the "
+                    "normalization its steps carry and the episode does not record which one it was; keep "
+                    "only the one it was recorded with in the recordings folder"
+                )
+            sha = matches[0]
+        named.setdefault(str(sha), []).append(ep)
+    if not named:
+        raise RecordingError(f"{root}: object {object_id!r}: its episodes hold no steps")
+    if len(named) > 1:
+        listed = "; ".join(
+            f"{sha[:12]}... ({', '.join(sorted({e.parent.name for e in eps}))})"
+            for sha, eps in sorted(named.items())
+        )
+        raise RecordingError(
+            f"{root}: object {object_id!r} was normalized by {len(named)} different nominal scans: {listed}. "
+            "An object has one nominal shape: train on the sessions of one scan (move the others out of the "
+            "recordings folder) or record them again against one scan"
+        )
+    ((sha, eps),) = named.items()
+    for scan in scans:
+        if digest(scan) == sha:
+            return scan
+    raise RecordingError(
+        f"{root}: object {object_id!r}: session {eps[0].parent.name} was normalized by the nominal scan "
+        f"{where.get(sha, '(path not recorded)')} (sha256 {sha[:12]}...), which is not a complete "
+        f"nominal_scan episode under {root} ({len(scans)} other scan(s) of it are); copy that nominal_scan "
+        "session into the recordings folder"
+    )
 
 
 def record_pose(rec) -> np.ndarray:
@@ -320,30 +477,43 @@ def build_training_data(
     train: list[TrajectoryData] = []
     test: list[TrajectoryData] = []
     for oi, obj in enumerate(wanted):
-        if obj not in nominal and not obj.startswith("bike_chain"):
+        left_out = [st for se in sessions if se.object_id == obj for _p, st in se.skipped]
+        if not contact[obj] and left_out:
             raise RecordingError(
-                f"{root}: object {obj!r} has trajectories but no nominal scan; record one with "
-                f"`rig collect --protocol nominal_scan --object {obj}`"
+                f"{root}: object {obj!r} has no complete episode ({len(left_out)} skipped: "
+                f"{', '.join(sorted(set(left_out)))}); pass --include-aborted to train on aborted ones"
             )
+        scan = scan_norm = None
+        if needs_nominal(contact[obj], sessions):
+            if not nominal.get(obj):
+                raise RecordingError(
+                    f"{root}: object {obj!r} has trajectories but no nominal scan; record one with "
+                    f"`rig collect --protocol nominal_scan --object {obj}`"
+                )
+            scan = resolve_nominal(obj, nominal[obj], contact[obj], sessions, root)
+            scan_norm = _normalization_of_scan(scan)
+        by_dir = {se.path: se for se in sessions}
         trajectories: list[list[StepData]] = []
+        recorded: list[str | None] = []  # per trajectory: the split its protocol recorded
         scale = offset = None
         for episode_no, ep in enumerate(contact[obj]):
             steps = []
             for rec in iter_steps(ep):
                 scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
+                if scan is not None and not same_normalization((float(scale), offset), scan_norm):
+                    raise RecordingError(
+                        f"{ep}: step {rec.step} is normalized with scale {float(scale):.6g}, offset "
+                        f"{np.round(offset, 6).tolist()}, but the nominal scan the episode names ({scan}) "
+                        "has another normalization; the recording is inconsistent (record it again)"
+                    )
                 steps.append(step_from_record(rec, oi, episode_no, len(steps), rng, opts.max_cloud_points))
             if steps:
                 trajectories.append(steps)
+                recorded.append(recorded_split(ep, by_dir.get(ep.parent)))
         if not trajectories:
-            left_out = [st for se in sessions if se.object_id == obj for _p, st in se.skipped]
-            if not contact[obj] and left_out:
-                raise RecordingError(
-                    f"{root}: object {obj!r} has no complete episode ({len(left_out)} skipped: "
-                    f"{', '.join(sorted(set(left_out)))}); pass --include-aborted to train on aborted ones"
-                )
             raise RecordingError(f"{root}: object {obj!r}: its episodes hold no steps")
-        if obj in nominal:
-            p, n, scale, offset = load_nominal(nominal[obj])
+        if scan is not None:
+            p, n, scale, offset = load_nominal(scan)
             p = (p - offset) * scale
         else:  # the chain has no undeformed shape: its first observed configuration stands in
             first = trajectories[0][0]
@@ -351,13 +521,21 @@ def build_training_data(
         off, sdf = signed_distance_samples(p, n, rng, opts.n_off_near, opts.n_off_uniform, opts.near_sigma)
         objects.append(ObjectData(obj, p, n, off, sdf))
         norms[obj] = {"scale": float(scale), "offset": [float(v) for v in offset]}
-        order = rng.permutation(len(trajectories))
-        n_test = max(1, round(len(trajectories) * opts.test_fraction)) if len(trajectories) > 1 else 0
-        for rank, t in enumerate(order):
-            (test if rank < n_test else train).append(TrajectoryData(trajectories[t]))
+        # the split a protocol recorded decides; the seeded 9:1 split only the trajectories without one
+        free = [k for k, sp in enumerate(recorded) if sp is None]
+        order = rng.permutation(len(free))
+        n_free_test = max(1, round(len(free) * opts.test_fraction)) if len(free) > 1 else 0
+        split_of = {k: sp for k, sp in enumerate(recorded) if sp is not None}
+        split_of.update({free[t]: "test" if rank < n_free_test else "train" for rank, t in enumerate(order)})
+        for k in [free[t] for t in order] + [k for k in range(len(trajectories)) if recorded[k] is not None]:
+            (test if split_of[k] == "test" else train).append(TrajectoryData(trajectories[k]))
+        n_test = sum(1 for sp in split_of.values() if sp == "test")
+        n_recorded = len(trajectories) - len(free)
         say(
             f"dataset: {obj}: {len(p)} nominal points, {len(trajectories)} trajectories "
-            f"({len(trajectories) - n_test} train, {n_test} test)"
+            f"({len(trajectories) - n_test} train, {n_test} test"
+            + (f"; {n_recorded} by the split the protocol recorded" if n_recorded else "")
+            + ")"
         )
     data = TrainingData(objects, train, test)
     cache.parent.mkdir(parents=True, exist_ok=True)

@@ -67,8 +67,10 @@ from virdo.dataset import (
     describe_skipped,
     find_sessions,
     load_nominal,
+    needs_nominal,
     read_split,
     record_pose,
+    resolve_nominal,
     sort_sessions,
     step_from_record,
     trajectory_fingerprint,
@@ -389,9 +391,14 @@ def load_trajectories(
     objects: dict[str, EvalObject] = {}
     out: list[EvalTrajectory] = []
     for obj in sorted(contact):
+        if not contact[obj]:
+            continue  # every episode of it was skipped (said above)
         unseen = obj not in known or splits.get(obj) == "test"
-        if obj in nominal:
-            p, n, scale, offset = load_nominal(nominal[obj])
+        scan = None
+        if nominal.get(obj) and needs_nominal(contact[obj], sessions):
+            scan = resolve_nominal(obj, nominal[obj], contact[obj], sessions, Path(recordings))
+        if scan is not None:
+            p, n, scale, offset = load_nominal(scan)
             norm = Normalization(scale, offset)
             pts = norm.apply(p)
         elif unseen:

@@ -184,7 +184,7 @@ def test_an_aborted_nominal_scan_is_never_the_nominal_shape(tmp_path: Path) -> N
     for include in (False, True):
         sessions = find_sessions(root, include_aborted=include)
         nominal, _, _ = sort_sessions(sessions)
-        assert nominal["spatula_1"].parent.name == "20260101-000000_nominal_scan_spatula_1"
+        assert [p.parent.name for p in nominal["spatula_1"]] == ["20260101-000000_nominal_scan_spatula_1"]
 
 
 def test_unknown_schema_version(tmp_path: Path) -> None:
@@ -240,3 +240,205 @@ def test_rig_train_says_what_it_skipped_and_include_aborted_reaches_the_dataset(
     assert res.exit_code == 0 and len(seen[1].train_trajectories) == 1, (
         "a resumed run reads what it began with"
     )
+
+
+# --- one nominal shape per object -----------------------------------------------------------------------
+def _scan(root: Path, name: str, scale: float, n: int = 3000) -> Path:
+    """A complete nominal_scan session ``name`` of spatula_1 with ``n`` points and normalization ``scale``."""
+    d = root / name
+    d.mkdir(parents=True)
+    write_session_yaml(
+        d,
+        rig_config=minimal_raw_config("test"),
+        protocol="nominal_scan",
+        parameters={},
+        seed=0,
+        object_id="spatula_1",
+    )
+    w = EpisodeWriter(d / "episode_0000.mcap", {"protocol": "nominal_scan"})
+    w.write(TOPIC_NOMINAL, cloud_message(*box_cloud(np.random.default_rng(n), n)))
+    w.write_metadata("normalization", {"scale": repr(scale), "offset": "0.0,0.0,0.12"})
+    w.close()
+    return d / "episode_0000.mcap"
+
+
+def _contact(root: Path, name: str, scale: float, nominal: Path | None, episodes: int = 2) -> Path:
+    """A spatula_table session ``name`` whose steps carry normalization ``scale`` and which records
+    ``nominal`` as its nominal scan (None: recorded before rig recorded one)."""
+    from rig.recording import nominal_sha256
+
+    d = root / name
+    d.mkdir(parents=True)
+    ref = {"sha256": nominal_sha256(nominal), "episode": str(nominal.relative_to(root))} if nominal else None
+    cfg = minimal_raw_config("test")
+    cfg["objects"] = {"spatula_1": {"kind": "spatula", "split": "train"}}
+    write_session_yaml(
+        d,
+        rig_config=cfg,
+        protocol="spatula_table",
+        parameters={},
+        seed=0,
+        object_id="spatula_1",
+        extra={"nominal": ref} if ref else None,
+    )
+    rng = np.random.default_rng(1)
+    for e in range(episodes):
+        meta = {"protocol": "spatula_table"}
+        if ref:
+            meta |= {"nominal_sha256": ref["sha256"], "nominal_episode": ref["episode"]}
+        w = EpisodeWriter(d / f"episode_{e:04d}.mcap", meta)
+        for s in range(2):
+            p, nrm = box_cloud(rng, 300)
+            rec = m.StepRecord(
+                m.Header.now("wrist"),
+                "spatula_1",
+                e,
+                s,
+                m.Pose.from_matrix(np.eye(4)),
+                np.full(6, 0.01),
+                np.full(6, 0.01),
+                m.Wrench.from_array([0, 0, 1.0, 0, 0, 0]),
+                50,
+                cloud=cloud_message(p, nrm),
+                norm_scale=scale,
+                norm_offset=np.array([0.0, 0.0, 0.12]),
+                in_contact=True,
+            )
+            w.write(TOPIC_STEPS, rec)
+        w.close()
+    return d
+
+
+def test_training_uses_exactly_the_nominal_scan_the_sessions_name(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    first = _scan(root, "20260101-000000_nominal_scan_spatula_1", 7.0, n=3000)
+    _scan(root, "20260101-000500_nominal_scan_spatula_1", 8.0, n=2000)  # newer, sorts last: the old pick
+    _contact(root, "20260101-000100_spatula_table_spatula_1", 7.0, first)
+    data, norms = build_training_data(root, OPTS, say=lambda *_: None)
+    assert norms["spatula_1"]["scale"] == 7.0 and len(data.objects[0].points) == 3000
+
+
+def test_sessions_normalized_by_different_scans_are_a_clear_error(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    a = _scan(root, "20260101-000000_nominal_scan_spatula_1", 7.0)
+    b = _scan(root, "20260101-000500_nominal_scan_spatula_1", 8.0, n=2000)
+    _contact(root, "20260101-000100_spatula_table_spatula_1", 7.0, a)
+    _contact(root, "20260101-000600_spatula_table_spatula_1", 8.0, b)
+    with pytest.raises(
+        RecordingError, match=r"'spatula_1' was normalized by 2 different nominal scans.*000600"
+    ):
+        build_training_data(root, OPTS, say=lambda *_: None)
+
+
+def test_a_named_scan_that_is_not_there_is_a_clear_error(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    a = _scan(root, "20260101-000000_nominal_scan_spatula_1", 7.0)
+    _contact(root, "20260101-000100_spatula_table_spatula_1", 7.0, a)
+    other = tmp_path / "elsewhere"
+    (root / "20260101-000000_nominal_scan_spatula_1").rename(other)
+    _scan(root, "20260101-000500_nominal_scan_spatula_1", 7.0, n=2000)  # same normalization, another scan
+    with pytest.raises(
+        RecordingError, match=r"20260101-000000_nominal_scan_spatula_1/episode_0000\.mcap.*not a"
+    ):
+        build_training_data(root, OPTS, say=lambda *_: None)
+
+
+def test_older_sessions_are_matched_by_their_normalization(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    _scan(root, "20260101-000000_nominal_scan_spatula_1", 7.0, n=3000)
+    _scan(root, "20260101-000500_nominal_scan_spatula_1", 8.0, n=2000)
+    _contact(root, "20260101-000100_spatula_table_spatula_1", 7.0, None)
+    data, norms = build_training_data(root, OPTS, say=lambda *_: None)
+    assert norms["spatula_1"]["scale"] == 7.0 and len(data.objects[0].points) == 3000
+    _contact(root, "20260101-000200_spatula_table_spatula_1", 9.0, None)
+    with pytest.raises(RecordingError, match=r"000200.*no complete nominal scan .* has the normalization"):
+        build_training_data(root, OPTS, say=lambda *_: None)
+
+
+def test_steps_that_disagree_with_their_named_scan_are_a_clear_error(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    a = _scan(root, "20260101-000000_nominal_scan_spatula_1", 7.0)
+    _contact(root, "20260101-000100_spatula_table_spatula_1", 7.5, a)
+    with pytest.raises(RecordingError, match=r"step 0 is normalized with scale 7\.5.*inconsistent"):
+        build_training_data(root, OPTS, say=lambda *_: None)
+
+
+# --- the split a protocol records -----------------------------------------------------------------------
+def _chain_session(
+    root: Path, name: str, split: str | None, episodes: int, *, in_episode: bool = True
+) -> Path:
+    """A bike_chain session of ``episodes`` 3-step episodes recorded with ``split`` (in the episode record
+    when ``in_episode``, always in session.yaml's protocol parameters; None: neither)."""
+    d = root / name
+    d.mkdir(parents=True)
+    cfg = minimal_raw_config("test")
+    cfg["objects"] = {"bike_chain": {"kind": "chain", "split": "train"}}
+    params = {} if split is None else {"split": split}
+    write_session_yaml(
+        d, rig_config=cfg, protocol="bike_chain", parameters=params, seed=0, object_id="bike_chain"
+    )
+    rng = np.random.default_rng(len(name) + episodes)
+    for e in range(episodes):
+        meta = {"protocol": "bike_chain"} | ({"split": split} if split and in_episode else {})
+        w = EpisodeWriter(d / f"episode_{e:04d}.mcap", meta)
+        for s in range(3):
+            p, nrm = box_cloud(rng, 300)
+            rec = m.StepRecord(
+                m.Header.now("wrist"),
+                "bike_chain",
+                e,
+                s,
+                m.Pose.from_matrix(np.eye(4)),
+                np.full(3, 0.01),
+                np.full(3, 0.01 * (e + 1)),
+                m.Wrench.from_array([0, 0, 1.0 + e, 0, 0, 0]),
+                50,
+                cloud=cloud_message(p, nrm),
+                norm_scale=1 / 0.45,
+                norm_offset=np.array([0.0, 0.12, 0.15]),
+            )
+            w.write(TOPIC_STEPS, rec)
+        w.close()
+    return d
+
+
+def _episode_keys(root: Path, pattern: str) -> set[str]:
+    from virdo.data import TrajectoryData
+    from virdo.dataset import step_from_record, trajectory_fingerprint
+
+    out = set()
+    for ep in root.glob(f"{pattern}/episode_*.mcap"):
+        rng = np.random.default_rng(0)
+        steps = [step_from_record(r, 0, 0, i, rng, 10) for i, r in enumerate(iter_steps(ep))]
+        out.add(trajectory_fingerprint(TrajectoryData(steps)))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_split_a_protocol_recorded_decides_train_and_test(tmp_path: Path, seed: int) -> None:
+    from virdo.dataset import trajectory_fingerprint
+
+    root = tmp_path / "rec"
+    _chain_session(root, "20260101-000000_bike_chain_bike_chain", "train", 3)
+    _chain_session(root, "20260101-000100_bike_chain_bike_chain", "test", 1, in_episode=False)  # session only
+    said: list[str] = []
+    data, _ = build_training_data(root, replace(OPTS, seed=seed), use_cache=False, say=said.append)
+    train = {trajectory_fingerprint(t) for t in data.train_trajectories}
+    test = {trajectory_fingerprint(t) for t in data.test_trajectories}
+    assert train == _episode_keys(root, "*000000_bike_chain*"), "the grid trains, whatever the seed"
+    assert test == _episode_keys(root, "*000100_bike_chain*"), "the random positions test"
+    assert any("3 train, 1 test; 4 by the split the protocol recorded" in x for x in said), said
+
+
+def test_without_a_recorded_split_the_9_to_1_split_applies(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    _chain_session(root, "20260101-000000_bike_chain_bike_chain", None, 4)
+    data, _ = build_training_data(root, OPTS, use_cache=False, say=lambda *_: None)
+    assert (len(data.train_trajectories), len(data.test_trajectories)) == (3, 1)
+
+
+def test_a_bad_recorded_split_is_a_clear_error(tmp_path: Path) -> None:
+    root = tmp_path / "rec"
+    _chain_session(root, "20260101-000000_bike_chain_bike_chain", "holdout", 1)
+    with pytest.raises(RecordingError, match=r"split is 'holdout'; it must be one of train, test"):
+        build_training_data(root, OPTS, use_cache=False, say=lambda *_: None)
