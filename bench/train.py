@@ -12,8 +12,9 @@ timing (the sampler's own cost is printed separately). Default batch: 1 on CPU (
 a 4-window stage-2 batch need several GB), 4 (the ``paper`` preset) on CUDA.
 
 ``--synthetic-chamfer`` also pretrains the tiny preset on synthetic shapes and prints the per-object nominal
-Chamfer x1e3 through :func:`nominal_chamfer_report` -- the function to call with the sim spatulas'
-``TrainingData`` once the recording -> dataset path exists.
+Chamfer x1e3 through :func:`nominal_chamfer_report`; ``--sim-nominal DIR`` does the same on the nominal scans
+recorded in ``DIR`` (``rig collect --protocol nominal_scan``), read through the recordings -> dataset path
+(:mod:`virdo.dataset`) that ``rig train`` uses.
 """
 
 from __future__ import annotations

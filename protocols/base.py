@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,19 +26,88 @@ from rig.errors import ConfigError, DeviceError, SafetyError
 StepSink = Callable[[m.StepRecord], None]
 
 
-def load_params(cls: type, name: str, overrides: dict[str, Any] | None = None) -> Any:
-    """Parameters of protocol ``name``: ``protocols/<name>.yaml`` defaults, then ``overrides``."""
+def load_params(cls: type, name: str, overrides: dict[str, Any] | None = None, *, source: str = "") -> Any:
+    """Parameters of protocol ``name``: ``protocols/<name>.yaml`` defaults, then ``overrides``, validated
+    (types, lengths, the protocol's own checks). ``source`` says where the overrides came from, for the
+    error message. Raises :class:`ConfigError` naming the parameter, e.g.
+    ``spatula_table (--params run.yaml): steps: input should be a valid integer (got 'many')``."""
+    from pydantic import TypeAdapter, ValidationError
+
     path = Path(__file__).with_name(f"{name}.yaml")
     raw = yaml.safe_load(path.read_text()) or {}
     raw.update(overrides or {})
+    where = f"{name} ({source})" if source else name
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - fields)
     if unknown:
-        raise ConfigError(f"{name}: unknown protocol parameter(s) {unknown}; known: {sorted(fields)}")
+        raise ConfigError(
+            f"{where}: unknown protocol parameter(s) {unknown}{_did_you_mean(unknown, fields)}; "
+            f"known: {sorted(fields)}"
+        )
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for key, value in raw.items():
+        try:  # strict: no "4" for 4 and no true for 1; YAML lists become the tuples the fields are
+            values[key] = TypeAdapter(hints[key]).validate_python(_tuples(value), strict=True)
+        except ValidationError as err:
+            raise ConfigError(f"{where}: {_param_problem(key, err, value)}") from err
     try:
-        return cls(**raw)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"{name}: bad protocol parameters: {err}") from err
+        return cls(**values)
+    except (TypeError, ValueError) as err:  # the protocol's own checks (__post_init__)
+        raise ConfigError(f"{where}: bad protocol parameters: {err}") from err
+
+
+def read_params_file(path: Path, cls: type, name: str) -> dict[str, Any]:
+    """The protocol parameters of a ``--params FILE``: a YAML mapping of the keys of
+    ``protocols/<name>.yaml``. An unreadable file, a file that is not a mapping, or an unknown key is a
+    :class:`ConfigError` naming the file (values are checked by :func:`load_params`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"--params {path}: no such file")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}:" if mark else ""
+        raise ConfigError(f"--params {path}:{where} not valid YAML: {getattr(err, 'problem', err)}") from err
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict) or not all(isinstance(k, str) for k in raw):
+        raise ConfigError(
+            f"--params {path}: must be a YAML mapping of {name} parameters (the keys of "
+            f"protocols/{name}.yaml), got {type(raw).__name__}"
+        )
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - fields)
+    if unknown:
+        raise ConfigError(
+            f"--params {path}: unknown {name} parameter(s) {unknown}{_did_you_mean(unknown, fields)}; "
+            f"known: {sorted(fields)}"
+        )
+    return dict(raw)
+
+
+def _tuples(v: Any) -> Any:
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def _did_you_mean(unknown: list[str], fields: set[str]) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(unknown[0], sorted(fields), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _param_problem(key: str, err: Any, value: Any) -> str:
+    """The first problem of a pydantic ``ValidationError`` of parameter ``key`` as ``key: problem (got
+    value)``."""
+    e = err.errors()[0]
+    msg = str(e["msg"])
+    msg = msg[:1].lower() + msg[1:]
+    if e["type"] == "missing" and e["loc"]:
+        return f"{key}: too few values (got {value!r})"
+    at = "".join(f"[{x}]" for x in e["loc"])
+    return f"{key}{at}: {msg} (got {value!r})"
 
 
 @dataclass
@@ -75,8 +145,8 @@ class Protocol:
         self.params = params
 
     @classmethod
-    def from_overrides(cls, overrides: dict[str, Any] | None = None) -> Protocol:
-        return cls(load_params(cls.Params, cls.name, overrides))
+    def from_overrides(cls, overrides: dict[str, Any] | None = None, *, source: str = "") -> Protocol:
+        return cls(load_params(cls.Params, cls.name, overrides, source=source))
 
     def params_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self.params)
@@ -191,4 +261,5 @@ __all__ = [
     "executed_action",
     "load_params",
     "measure_step",
+    "read_params_file",
 ]

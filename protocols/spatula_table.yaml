@@ -1,5 +1,6 @@
 # Defaults of the spatula_table protocol, from the VIRDO++ paper (CoRL 2022, "Spatula Manipulation Dataset").
-# Override with `rig collect --protocol spatula_table --episodes N --steps K` or a --params FILE of the same keys.
+# Override with `rig collect --protocol spatula_table --episodes N --steps K` or `--params FILE` (a YAML file of
+# these keys).
 
 # N trajectories per object (the paper: 28 per training spatula, 3 per held-out one).
 episodes: 28

@@ -1,17 +1,18 @@
 # Defaults of the wok protocol: spatula_table's contact-keeping loop, scraping inside the sim wok (a spherical
 # bowl of radius 0.30 m whose bottom is at (0.55, 0, 0.003)). Same keys as spatula_table.yaml.
-# Override with `rig collect --protocol spatula_table --episodes N --steps K` or a --params FILE of the same keys.
+# Override with `rig collect --protocol wok --episodes N --steps K` or `--params FILE` (a YAML file of these keys).
 
 # N trajectories per object (the paper: 28 per training spatula, 3 per held-out one).
 episodes: 28
 # k random actions per trajectory (the paper: 24).
 steps: 24
 # Each trajectory starts at a random wrist position in this box (base frame, m): the paper's
-# 0.10 x 0.24 x 0.06 m, placed over the table in front of the robot.
+# 0.10 x 0.24 x 0.06 m, placed over the wok's bowl, 4 cm higher than spatula_table's box over the table.
 start_box_center: [0.40, -0.03, 0.24]
 start_box_size: [0.10, 0.24, 0.06]
-# Tool orientation at the start: tilt of the handle from the downward vertical (rad), so the blade meets the
-# table at 40 deg (the sim's press orientation), and yaw of the blade about the vertical.
+# Tool orientation at the start: tilt of the handle from the downward vertical (rad; 40 deg between blade and
+# a level surface, as spatula_table's; the bowl's slope changes it where the blade touches), and yaw of the
+# blade about the vertical.
 start_tilt_rad: 0.8727
 start_yaw_rad: -1.5707963
 # Per-step random action, uniform in +-range per axis, base frame: translation x, y, z (m) then rotations

@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 
+from protocols import PROTOCOLS
 from rig import __version__
 from rig.errors import RigError
 
@@ -103,7 +104,9 @@ def up(
 
 @app.command("collect")
 def collect_cmd(
-    protocol: Annotated[str, typer.Option("--protocol", help="spatula_table, wok or nominal_scan.")],
+    protocol: Annotated[
+        str, typer.Option("--protocol", help=f"The protocol: {', '.join(sorted(PROTOCOLS))}.")
+    ],
     rig: RigOption = None,
     object_id: Annotated[str | None, typer.Option("--object", help="Object id from the config.")] = None,
     episodes: Annotated[int | None, typer.Option(help="Episodes (default: the protocol's, e.g. 28).")] = None,
@@ -122,10 +125,19 @@ def collect_cmd(
     split: Annotated[
         str | None, typer.Option("--split", help="bike_chain: train (the grid) or test (random positions).")
     ] = None,
+    params: Annotated[
+        Path | None,
+        typer.Option(
+            "--params",
+            help="YAML file of protocol parameters (the keys of protocols/<protocol>.yaml) overriding the "
+            "protocol's defaults; --episodes, --steps and --split override the file.",
+        ),
+    ] = None,
 ) -> None:
     """Run a protocol on the rig and record it (one MCAP file per episode).
 
-    Example: ``rig collect --protocol spatula_table --episodes 2`` then ``rig train recordings/``
+    Example: ``rig collect --protocol spatula_table --episodes 2`` then ``rig train recordings/``;
+    ``rig collect --protocol bike_chain --params chain.yaml`` with ``grid_n: 3`` in chain.yaml
     """
     from rig.collect import collect
 
@@ -139,6 +151,7 @@ def collect_cmd(
         out=out,
         resume=resume,
         split=split,
+        params=params,
     )
     done = [e for e in result.episodes if not e["aborted"]]
     typer.echo(

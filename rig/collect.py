@@ -196,20 +196,26 @@ def collect(
     out: Path = Path("recordings"),
     resume: Path | None = None,
     split: str | None = None,
+    params: Path | None = None,
     progress: bool = True,
     say=print,
 ) -> CollectResult:
-    """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input."""
+    """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input.
+
+    Protocol parameters: ``protocols/<name>.yaml``'s defaults, then the ``params`` YAML file (``--params``,
+    the same keys), then ``episodes``/``steps``/``split``; the result is recorded in session.yaml."""
+    from protocols.base import read_params_file
+
     cfg = load_config(rig)
     cls = get_protocol(protocol_name)
-    overrides = {
-        k: v for k, v in {"episodes": episodes, "steps": steps, "split": split}.items() if v is not None
-    }
+    flags = {k: v for k, v in {"episodes": episodes, "steps": steps, "split": split}.items() if v is not None}
     known = {f.name for f in dataclasses.fields(cls.Params)}
-    for name in [k for k in overrides if k not in known]:
-        if name == "split" or (overrides[name] is not None and name != "episodes"):
+    for name in [k for k in flags if k not in known]:
+        if name == "split" or (flags[name] is not None and name != "episodes"):
             raise ConfigError(f"--{name} does not apply to the {cls.name} protocol")
-    protocol: Protocol = cls.from_overrides(overrides)
+    overrides = {**(read_params_file(params, cls.Params, cls.name) if params is not None else {}), **flags}
+    source = f"--params {params}" if params is not None else ""
+    protocol: Protocol = cls.from_overrides(overrides, source=source)
     object_id = object_id or default_object(cfg, protocol)
     cfg.object(object_id)  # an unknown object is a clear error before anything moves
     if resume is not None:
