@@ -321,7 +321,13 @@ def _run_session(
     ``nominal_ref`` (:func:`nominal_reference`) names the nominal scan behind ``normalization``: it goes
     into session.yaml (``extra.nominal``) and every episode's metadata (``nominal_sha256``,
     ``nominal_episode``)."""
-    from rig.contract import EPISODE_NOMINAL_EPISODE, EPISODE_NOMINAL_SHA256, EPISODE_SPLIT, SESSION_NOMINAL
+    from rig.contract import (
+        EPISODE_NOMINAL_EPISODE,
+        EPISODE_NOMINAL_SHA256,
+        EPISODE_SPLIT,
+        EPISODE_SURFACE,
+        SESSION_NOMINAL,
+    )
 
     cfg, client, monitor, watcher = run.cfg, run.client, run.monitor, run.watcher
     seed, out, stop, progress, say = run.seed, run.out, run.stop, run.progress, run.say
@@ -357,6 +363,8 @@ def _run_session(
         }
     if isinstance(getattr(protocol.params, "split", None), str):  # the protocol's own split (bike_chain)
         episode_meta[EPISODE_SPLIT] = protocol.params.split
+    if protocol.needs_contact:  # the surface the tool touches: rig eval scores the contact line on it
+        episode_meta[EPISODE_SURFACE] = protocol.surface
     result = CollectResult(session_dir)
     if cfg.is_simulated:
         client.mount(object_id, protocol.surface)

@@ -44,6 +44,12 @@ META_NORMALIZATION = "normalization"
 EPISODE_SPLIT = "split"
 SPLITS = ("train", "test")
 
+#: Key of the ``episode`` record with the surface a contact protocol's tool touched: ``table`` (the plane
+#: z = 0 of the base frame) or ``wok``. ``rig eval`` scores the contact line on the table plane only.
+EPISODE_SURFACE = "surface"
+#: The surface of episodes recorded before rig recorded one, by protocol.
+PROTOCOL_SURFACES = {"spatula_table": "table", "wok": "wok"}
+
 #: Keys of the ``episode`` record that say which nominal scan a contact session's steps were normalized
 #: by: ``nominal_sha256`` (:func:`rig.recording.nominal_sha256` of that nominal_scan episode) and
 #: ``nominal_episode`` (its path relative to the recordings folder, for the message when it is missing).
@@ -110,6 +116,7 @@ __all__ = [
     "EPISODE_NOMINAL_SHA256",
     "EPISODE_RE",
     "EPISODE_SPLIT",
+    "EPISODE_SURFACE",
     "INTERRUPTED",
     "INTERRUPTED_RE",
     "META_EPISODE",
@@ -118,6 +125,7 @@ __all__ = [
     "META_RECOVERY",
     "META_SESSION",
     "PROFILE",
+    "PROTOCOL_SURFACES",
     "RECORDING_FORMAT",
     "RECOVERED",
     "RECOVERED_SUFFIX",

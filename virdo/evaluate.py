@@ -26,7 +26,10 @@ same estimation and prediction run on all their trajectories (the paper's "Test 
 normalization. On a real rig, as in the paper: the step's unoccluded observed cloud. On both, the contact
 line is the paper's: the two farthest ground-truth points with base ``z <= table_height + contact_eps``;
 the estimate's is the two farthest table-plane points where the SDF is ``<= contact_tolerance`` (the same
-2 mm band by default).
+2 mm band by default). The contact line is defined on the table plane: steps of episodes recorded on another
+surface (the ``surface`` an episode records, ``wok`` for the wok protocol) are left out of the contact-line
+table and counted (``contact_line_left_out`` in ``report.json``, a sentence under Tab. 2 in ``report.md``);
+their Chamfer and wrench numbers are scored as every other step's.
 
 **Occlusion** (paper: "occlusions at the bottom 0.15 x spatula-height"): the filter sees the step's cloud
 without the points in the bottom ``occlusion`` fraction of the tool's height, height measured along the tool
@@ -59,6 +62,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rig.contract import EPISODE_SURFACE, META_EPISODE, PROTOCOL_SURFACES
 from rig.errors import RecordingError, RigError
 from rig.processing import TOOL_UP_WRIST, Normalization, bottom_band_mask
 from virdo.data import StepData, TrajectoryData
@@ -289,6 +293,7 @@ class EvalTrajectory:
     steps: list[StepData]
     truth: list[GroundTruth]
     normalization: Normalization
+    surface: str | None = "table"  # what the tool touched (episode metadata): the contact line needs "table"
 
 
 @dataclass
@@ -308,27 +313,48 @@ def _truth_of(
     sim: Any | None,
     norm: Normalization,
     cfg: EvalConfig,
+    contact_surface: str | None = "table",
 ) -> GroundTruth:
     """Ground truth of one step. The contact line is the paper's on both rigs: the two farthest truth points
     with base ``z <= table_height + contact_eps`` (the sim's exact contact set is often a single point of a
-    stiff blade, which a band of the same width on the reconstruction would never match)."""
+    stiff blade, which a band of the same width on the reconstruction would never match). It is defined on
+    the table plane only: for a step recorded on another surface (``contact_surface``, e.g. the wok) there is
+    none (the step is left out of the contact-line table and counted)."""
     if sim is not None:
         surface = norm.apply(sim.surface.valid_xyz())
         source = "sim"
     else:
         surface = norm.apply(rec.cloud.valid_xyz())
         source = "observed"
-    cluster = contact_cluster_from_points(
-        normalized_to_base(surface, record_pose(rec), norm), cfg.contact_eps, cfg.table_height
-    )
-    line = None if cluster.empty else contact_line(cluster.points)
+    line = None
+    if contact_surface == "table":
+        cluster = contact_cluster_from_points(
+            normalized_to_base(surface, record_pose(rec), norm), cfg.contact_eps, cfg.table_height
+        )
+        line = None if cluster.empty else contact_line(cluster.points)
     return GroundTruth(surface, line, source)
 
 
+def episode_surface(path: Path) -> str | None:
+    """The surface an episode's tool touched: its ``episode`` record's ``surface``; for files recorded before
+    rig recorded it, the protocol's (``spatula_table``: table, ``wok``: wok); ``None`` for protocols without
+    contact (``bike_chain``, ``nominal_scan``) or an unknown one."""
+    from rig.recording import read_episode
+
+    meta = read_episode(path).meta(META_EPISODE) or {}
+    return meta.get(EPISODE_SURFACE) or PROTOCOL_SURFACES.get(meta.get("protocol", ""))
+
+
 def read_trajectory(
-    path: Path, object_index: int, trajectory: int, cfg: EvalConfig, rng: np.random.Generator
+    path: Path,
+    object_index: int,
+    trajectory: int,
+    cfg: EvalConfig,
+    rng: np.random.Generator,
+    contact_surface: str | None = "table",
 ) -> tuple[list[StepData], list[GroundTruth], Normalization | None]:
-    """The steps of one episode (as :func:`virdo.dataset.step_from_record` makes them) and their truth."""
+    """The steps of one episode (as :func:`virdo.dataset.step_from_record` makes them) and their truth;
+    ``contact_surface``: what the tool touched (:func:`episode_surface`)."""
     from rig.recording import read_episode
 
     ep = read_episode(path)
@@ -351,7 +377,7 @@ def read_trajectory(
                 f"{path}: step {i} (scan {r.cloud_sequence}) has no {TOPIC_TRUTH} message although the file "
                 "has that channel; the recording is damaged (rig info shows its gaps)"
             )
-        truth.append(_truth_of(r, sim, norm, cfg))
+        truth.append(_truth_of(r, sim, norm, cfg, contact_surface))
     return steps, truth, norm
 
 
@@ -412,7 +438,8 @@ def load_trajectories(
         index = len(objects)
         per_split: dict[str, int] = {}
         for k, ep in enumerate(contact[obj]):
-            steps, truth, step_norm = read_trajectory(ep, index, k, cfg, rng)
+            surface = episode_surface(ep)
+            steps, truth, step_norm = read_trajectory(ep, index, k, cfg, rng, surface)
             if not steps:
                 continue
             norm = norm or step_norm
@@ -423,7 +450,7 @@ def load_trajectories(
             if cfg.max_trajectories is not None and per_split.get(split, 0) >= cfg.max_trajectories:
                 continue
             per_split[split] = per_split.get(split, 0) + 1
-            out.append(EvalTrajectory(obj, ep, split, steps, truth, step_norm))
+            out.append(EvalTrajectory(obj, ep, split, steps, truth, step_norm, surface))
         if pts is None:  # the chain: its first observed configuration is its nominal shape
             first = next(t for t in out if t.object_id == obj)
             pts, n = first.steps[0].cloud.astype(np.float64), first.steps[0].normals.astype(np.float64)
@@ -846,6 +873,10 @@ def _summarize(
             ws = _wrench_stats([r for r in sel if r["kind"] == "prediction"])
             if ws is not None:
                 wrench.setdefault(method, {})[g] = ws
+    left_out: dict[str, int] = {}  # steps whose contact line is not scored: recorded on another surface
+    for t in trajs:
+        if t.surface not in ("table", None) and t.steps and t.steps[0].pose.shape[0] == 7:
+            left_out[str(t.surface)] = left_out.get(str(t.surface), 0) + len(t.steps)
     sources = sorted({t.truth[0].source for t in trajs})
     kinds = {t.episode.parent.name for t in trajs}
     chain = all("bike_chain" in k for k in kinds)
@@ -874,6 +905,7 @@ def _summarize(
         "paper_column": "chain" if chain else "spatula",
         "chamfer_x1e3": chamfer,
         "contact_line_mm": contact,
+        "contact_line_left_out": left_out,
         "wrench_prediction": wrench,
         "filter_step_seconds": summarize(filter_seconds),
         "steps": rows,
@@ -1026,6 +1058,19 @@ def table2(report: dict[str, Any]) -> str:
     return _table(header, rows)
 
 
+def _left_out_note(report: dict[str, Any]) -> str:
+    """The sentence that counts the steps left out of the contact-line table (recorded on a surface other
+    than the table: the contact line is defined on the table plane)."""
+    left = report.get("contact_line_left_out") or {}
+    if not left:
+        return ""
+    parts = ", ".join(f"{n} step(s) recorded on the {surface}" for surface, n in sorted(left.items()))
+    return (
+        f" Left out of this table: {parts}: the contact line is scored against the table plane only, so "
+        "these steps enter the Chamfer and wrench tables but not this one."
+    )
+
+
 def table5(report: dict[str, Any]) -> str:
     """Paper Tab. 5: signed wrench prediction error per component, mean (std)."""
     wr = report["wrench_prediction"].get("virdo", {})
@@ -1126,7 +1171,7 @@ def format_report(report: dict[str, Any]) -> str:
         f"The contact cluster is where the reconstructed SDF is <= {cfg['contact_tolerance'] * 1e3:.1f} mm "
         f"on the table plane (sampled every {cfg['contact_spacing']} normalized units); the line is its two "
         "farthest points; the error is the mean distance of matched endpoints. A step where no contact is "
-        "found although there is one counts as failed.",
+        "found although there is one counts as failed." + _left_out_note(report),
         "",
         "## Wrench prediction errors (paper Tab. 5, appendix)",
         "",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -49,13 +50,20 @@ def _nominal_session(root: Path, cfg: dict, obj: str, rng: np.random.Generator) 
 
 
 def _contact_session(
-    root: Path, cfg: dict, obj: str, episodes: int, steps: int, rng: np.random.Generator, truth: bool
+    root: Path,
+    cfg: dict,
+    obj: str,
+    episodes: int,
+    steps: int,
+    rng: np.random.Generator,
+    truth: bool,
+    protocol: str = "spatula_table",
 ) -> None:
-    d = root / f"20260101-000100_spatula_table_{obj}"
+    d = root / f"20260101-000100_{protocol}_{obj}"
     d.mkdir(parents=True)
-    write_session_yaml(d, rig_config=cfg, protocol="spatula_table", parameters={}, seed=0, object_id=obj)
+    write_session_yaml(d, rig_config=cfg, protocol=protocol, parameters={}, seed=0, object_id=obj)
     for e in range(episodes):
-        w = EpisodeWriter(d / f"episode_{e:04d}.mcap", {"protocol": "spatula_table"})
+        w = EpisodeWriter(d / f"episode_{e:04d}.mcap", {"protocol": protocol})
         for s in range(steps):
             bend = 0.3 * s + 0.1 * e
             seq = 100 * e + s
@@ -395,3 +403,27 @@ def test_eval_reads_complete_episodes_and_aborted_ones_as_the_run_did(tmp_path: 
     assert any("eval: skipped 1 of 6 episode file(s): 1 aborted" in x for x in said), said
     _, trajs = load_trajectories(root, ["spatula_1"], {**doc, "include_aborted": True}, FAST, say=said.append)
     assert len(trajs) == 5
+
+
+def test_wok_steps_are_left_out_of_the_contact_line_table_and_counted(
+    trained: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The same truth as the table recordings (points at z = 0), but recorded by the wok protocol: the
+    contact line is not scored against the table plane for them, and the report says how many there are."""
+    _, run = trained
+    rng = np.random.default_rng(0)
+    cfg = minimal_raw_config("test")
+    cfg["objects"] = {"spatula_1": {"kind": "spatula", "split": "train"}}
+    root = tmp_path / "wok"
+    _nominal_session(root, cfg, "spatula_1", rng)
+    _contact_session(root, cfg, "spatula_1", 1, 3, rng, True, protocol="wok")
+    cfg_eval = EvalConfig(**{**FAST.__dict__, "max_trajectories": 1})
+    doc = json.loads((run / "dataset.json").read_text())
+    _, trajs = load_trajectories(root, ["spatula_1"], doc, cfg_eval, say=lambda _m: None)
+    assert [t.surface for t in trajs] == ["wok"] and all(g.contact_line is None for g in trajs[0].truth)
+    report = evaluate(run, root, tmp_path / "report", cfg_eval, progress=False, say=lambda _m: None)
+    assert report["contact_line_left_out"] == {"wok": 3}
+    assert all(r["contact_mm"] is None for r in report["steps"]), "no contact line scored on the wok"
+    assert all(math.isfinite(r["chamfer_x1e3"]) for r in report["steps"] if r["mesh_error"] is None)
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "Left out of this table: 3 step(s) recorded on the wok" in md
