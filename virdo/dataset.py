@@ -23,17 +23,21 @@ random positions ``test``; the episode's ``split`` metadata, else the session's
 ``protocol.parameters.split``). Trajectories without one are split 9:1 into train/test per object, in episode
 order after a seeded shuffle (the paper: 25 train + 3 test of 28). Held-out objects (``split: test`` in the
 rig config) are excluded.
-A cache (``<recordings>/.virdo_cache/<key>.pkl``, keyed on the files' paths, sizes and modification times
-and the options) makes a second run start fast.
+A cache (``<recordings>/.virdo_cache/<key>.npz``, keyed on the files' paths, sizes and modification times,
+the options and a hash of this code, :func:`dataset_code_version`) makes a second run start fast. It holds
+arrays and a JSON description only (``numpy.load(..., allow_pickle=False)``): a copied or shared recordings
+folder cannot run code through it, and a damaged cache is rebuilt with a message.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
-import pickle
+import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -61,7 +65,6 @@ from rig.errors import RecordingError
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
 CACHE_DIR = ".virdo_cache"
-CACHE_VERSION = 2
 
 #: Farther from the cloud than its sampling scale (the median distance of a sample to its 8th neighbour),
 #: a point is inside only when the direction from its nearest cloud point makes an angle with that point's
@@ -372,13 +375,108 @@ def trajectory_fingerprint(trajectory: TrajectoryData) -> str:
     return h.hexdigest()[:32]
 
 
+# --- the dataset cache -----------------------------------------------------------------------------------
+#: What the cache file holds and how; bump it when :func:`_save_cache`'s layout changes. The cache key also
+#: holds :func:`dataset_code_version`, so any change to the code that builds the data starts a new cache.
+CACHE_FORMAT = 3
+#: The dataclasses a cache may name (decoding never looks a type up by an arbitrary name).
+_CACHE_TYPES = {c.__name__: c for c in (ObjectData, StepData, TrajectoryData, TrainingData)}
+_META = "__meta__"
+
+
+def dataset_code_version() -> str:
+    """A hash of the code that turns recordings into :class:`TrainingData` (this module and
+    :mod:`virdo.data`): part of the cache key, so a cache made by other code is never read."""
+    h = hashlib.sha256()
+    for path in (Path(__file__), Path(__file__).with_name("data.py")):
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _cache_key(sessions: list[SessionRef], opts: DatasetOptions) -> str:
-    h = hashlib.sha256(json.dumps([CACHE_VERSION, opts.__dict__], sort_keys=True, default=str).encode())
+    h = hashlib.sha256(
+        json.dumps(
+            [CACHE_FORMAT, dataset_code_version(), opts.__dict__], sort_keys=True, default=str
+        ).encode()
+    )
     for s in sessions:
         for ep in s.episodes:
             st = ep.stat()
             h.update(f"{ep.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:24]
+
+
+def _encode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
+    """A JSON-able description of ``value``; its arrays go into ``arrays`` (``a<N>``)."""
+    if isinstance(value, np.ndarray):
+        name = f"a{len(arrays)}"
+        arrays[name] = value
+        return {"__array__": name}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        kind = type(value).__name__
+        if _CACHE_TYPES.get(kind) is not type(value):
+            raise TypeError(f"the dataset cache cannot store a {kind}")
+        return {
+            "__dataclass__": kind,
+            "fields": {f.name: _encode(getattr(value, f.name), arrays) for f in dataclasses.fields(value)},
+        }
+    if isinstance(value, list | tuple):
+        return [_encode(v, arrays) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _encode(v, arrays) for k, v in value.items()}
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, str | int | float | bool):
+        return value
+    raise TypeError(f"the dataset cache cannot store a {type(value).__name__}")
+
+
+def _decode(doc: Any, arrays: Any) -> Any:
+    if isinstance(doc, list):
+        return [_decode(v, arrays) for v in doc]
+    if isinstance(doc, dict) and "__array__" in doc:
+        return np.ascontiguousarray(arrays[str(doc["__array__"])])
+    if isinstance(doc, dict) and "__dataclass__" in doc:
+        cls = _CACHE_TYPES[str(doc["__dataclass__"])]  # KeyError: not a type the cache writes
+        fields = {k: _decode(v, arrays) for k, v in doc["fields"].items()}
+        obj = cls(**fields)  # validated as when it was built (shapes, finite values, ...)
+        for name, v in fields.items():
+            if isinstance(v, np.ndarray):
+                setattr(obj, name, v)  # the stored values exactly (validation renormalizes normals)
+        return obj
+    if isinstance(doc, dict):
+        return {k: _decode(v, arrays) for k, v in doc.items()}
+    return doc
+
+
+def _save_cache(path: Path, data: TrainingData, norms: dict[str, dict]) -> None:
+    """``(data, norms)`` as one ``.npz`` file (no pickle): the arrays, and a JSON description of the
+    containers in the member ``__meta__``; written to a temporary file and renamed into place."""
+    arrays: dict[str, np.ndarray] = {}
+    doc = {"format": CACHE_FORMAT, "data": _encode(data, arrays), "norms": _encode(norms, arrays)}
+    arrays[_META] = np.frombuffer(json.dumps(doc).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _load_cache(path: Path) -> tuple[TrainingData, dict[str, dict]]:
+    """The ``(data, norms)`` of :func:`_save_cache`; any damage raises (the caller rebuilds). Never
+    unpickles anything (``allow_pickle=False``)."""
+    with np.load(path, allow_pickle=False) as arrays:
+        doc = json.loads(bytes(arrays[_META]).decode())
+        if not isinstance(doc, dict) or doc.get("format") != CACHE_FORMAT:
+            raise ValueError(f"cache format {doc.get('format') if isinstance(doc, dict) else doc!r}")
+        data = _decode(doc["data"], arrays)
+        norms = _decode(doc["norms"], arrays)
+    if not isinstance(data, TrainingData) or not isinstance(norms, dict):
+        raise ValueError("not a dataset cache")
+    return data, norms
 
 
 def load_nominal(episode: Path) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
@@ -460,10 +558,12 @@ def build_training_data(
     skipped = describe_skipped(sessions)
     if skipped is not None:
         say(f"dataset: {skipped}")
-    cache = root / CACHE_DIR / f"{_cache_key(sessions, opts)}.pkl"
+    cache = root / CACHE_DIR / f"{_cache_key(sessions, opts)}.npz"
     if use_cache and cache.is_file():
-        with cache.open("rb") as f:
-            return pickle.load(f)
+        try:
+            return _load_cache(cache)
+        except Exception as err:  # damaged, truncated, foreign: never fatal, the recordings are the truth
+            say(f"dataset: the cache {cache} is damaged ({type(err).__name__}: {err}); rebuilding it")
 
     rng = np.random.default_rng(opts.seed)
     nominal, contact, splits = sort_sessions(sessions)
@@ -538,11 +638,10 @@ def build_training_data(
             + ")"
         )
     data = TrainingData(objects, train, test)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    with tmp.open("wb") as f:
-        pickle.dump((data, norms), f)
-    tmp.replace(cache)
+    try:
+        _save_cache(cache, data, norms)
+    except OSError as err:  # a read-only recordings folder: train anyway, from scratch next time
+        say(f"dataset: could not write the cache {cache} ({err}); the next run reads the recordings again")
     return data, norms
 
 

@@ -442,3 +442,71 @@ def test_a_bad_recorded_split_is_a_clear_error(tmp_path: Path) -> None:
     _chain_session(root, "20260101-000000_bike_chain_bike_chain", "holdout", 1)
     with pytest.raises(RecordingError, match=r"split is 'holdout'; it must be one of train, test"):
         build_training_data(root, OPTS, use_cache=False, say=lambda *_: None)
+
+
+# --- the cache -------------------------------------------------------------------------------------------
+def _all_arrays(data) -> list[np.ndarray]:
+    out = []
+    for o in data.objects:
+        out += [o.points, o.normals, o.off_points, o.off_sdf]
+    for t in data.train_trajectories + data.test_trajectories:
+        for s in t.steps:
+            out += [s.cloud, s.normals, s.wrench, s.pose, s.action]
+    return out
+
+
+def test_the_cache_is_npz_without_pickle_and_reads_back_exactly(tmp_path: Path, monkeypatch) -> None:
+    import virdo.dataset as ds
+
+    root = make_recordings(tmp_path / "rec")
+    data, norms = build_training_data(root, OPTS, say=lambda *_: None)
+    (cache,) = (root / ".virdo_cache").iterdir()
+    assert cache.suffix == ".npz"
+    with np.load(cache, allow_pickle=False) as z:  # nothing in it needs pickle
+        assert "__meta__" in z.files
+    monkeypatch.setattr("rig.recording.iter_steps", lambda *_a: pytest.fail("read the recordings again"))
+    again, norms2 = build_training_data(root, OPTS, say=lambda *_: None)
+    assert norms2 == norms and again.object_ids == data.object_ids
+    assert len(again.train_trajectories) == len(data.train_trajectories)
+    for a, b in zip(_all_arrays(again), _all_arrays(data), strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b), "bit for bit what was built"
+    monkeypatch.undo()  # the recordings may be read again: the key changes with the dataset code
+    monkeypatch.setattr(ds, "dataset_code_version", lambda: "other code")
+    build_training_data(root, OPTS, say=lambda *_: None)
+    assert len(list((root / ".virdo_cache").iterdir())) == 2, "other dataset code: another cache key"
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "pickle", "wrong_json"])
+def test_a_damaged_cache_is_rebuilt_with_a_message(tmp_path: Path, damage: str) -> None:
+    import pickle
+
+    root = make_recordings(tmp_path / "rec")
+    data, _ = build_training_data(root, OPTS, say=lambda *_: None)
+    (cache,) = (root / ".virdo_cache").iterdir()
+    marker = tmp_path / "pwned"
+    if damage == "truncate":
+        cache.write_bytes(cache.read_bytes()[: cache.stat().st_size // 2])
+    elif damage == "garbage":
+        cache.write_bytes(b"\0" * 100)
+    elif damage == "pickle":  # a shared recordings folder with a booby-trapped cache: never executed
+
+        class Trap:
+            def __reduce__(self):
+                return (marker.write_text, ("ran code from the cache",))
+
+        cache.write_bytes(pickle.dumps(Trap()))
+    else:
+        with np.load(cache, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["__meta__"] = np.frombuffer(b'{"format": 3, "data": {"__dataclass__": "os.system"}}', np.uint8)
+        with cache.open("wb") as f:
+            np.savez(f, **arrays)
+    said: list[str] = []
+    again, _ = build_training_data(root, OPTS, say=said.append)
+    assert any("is damaged" in x and "rebuilding it" in x for x in said), said
+    assert not marker.exists()
+    for a, b in zip(_all_arrays(again), _all_arrays(data), strict=True):
+        assert np.array_equal(a, b)
+    said.clear()
+    build_training_data(root, OPTS, say=said.append)
+    assert not any("damaged" in x for x in said), "the rebuilt cache is whole"
