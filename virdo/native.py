@@ -10,7 +10,13 @@ back to PyTorch ops when they are not available.
 ``gcc`` or ``clang``; ``-O3 -march=native``) into a shared library in the cache directory
 (``$RIG_CACHE_DIR``, else ``$XDG_CACHE_HOME/rig``, else ``~/.cache/rig``), named by a hash of the source,
 the compiler's version, the flags and this CPU's model and feature flags, so a library is never loaded on a
-machine it was not built for. It takes well under a second; later processes load the built file. Without
+machine it was not built for. It takes well under a second; later processes load the built file.
+
+**Trust.** The cache folder and its ``kernels`` folder are created ``0700``; an existing one owned by another
+user, or writable by group or others, is refused (no kernels, a warning that says how to fix it), since
+whoever can write there could put code into this process. Next to each library its SHA-256 is kept
+(``<name>.so.sha256``, written after the build); before ``ctypes`` loads a library its content is hashed
+(through the same open file that is then loaded, on Linux) and must match, else it is rebuilt. Without
 a compiler, on a platform other than Linux/macOS x86_64 or arm64, or with ``RIG_NATIVE_KERNELS=0``, there
 are no kernels (``None``) and the filter uses PyTorch ops for the same numbers (up to bfloat16 rounding).
 A failed build is reported once as a warning with the compiler's message.
@@ -24,6 +30,7 @@ import logging
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 import threading
@@ -32,7 +39,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["NativeKernels", "cache_dir", "kernels"]
+__all__ = ["NativeKernels", "cache_dir", "kernels", "private_folder"]
 
 log = logging.getLogger(__name__)
 
@@ -179,28 +186,110 @@ def _load() -> NativeKernels | None:
     for part in (SOURCE.read_bytes(), version.encode(), " ".join(flags).encode(), _machine_id().encode()):
         digest.update(part)
         digest.update(b"\0")
-    target = cache_dir() / "kernels" / f"virdo-{digest.hexdigest()[:20]}.so"
-    if not target.is_file():
+    folder = cache_dir() / "kernels"
+    try:
+        private_folder(cache_dir())
+        private_folder(folder)
+    except OSError as err:
+        log.warning("native Refine kernels not built or loaded (%s; the filter uses PyTorch ops)", err)
+        return None
+    target = folder / f"virdo-{digest.hexdigest()[:20]}.so"
+    if target.is_file():
         try:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-                built = Path(tmp) / target.name
-                proc = subprocess.run(
-                    [cc, *flags, "-o", str(built), str(SOURCE)], capture_output=True, text=True, timeout=120
-                )
-                if proc.returncode != 0:
-                    log.warning(
-                        "native Refine kernels not built (%s failed; the filter uses PyTorch ops): %s",
-                        cc,
-                        (proc.stderr or proc.stdout).strip()[-2000:],
-                    )
-                    return None
-                os.replace(built, target)  # atomic: a concurrent process sees the whole file or none
-        except (OSError, subprocess.SubprocessError) as err:
-            log.warning("native Refine kernels not built (%s; the filter uses PyTorch ops)", err)
+            return _load_verified(target)
+        except _Unverified as err:
+            log.warning("native Refine kernels: %s; rebuilding it", err)
+        except OSError as err:
+            log.warning(
+                "native Refine kernels not loaded from %s (%s; the filter uses PyTorch ops)", target, err
+            )
             return None
     try:
-        return NativeKernels(ctypes.CDLL(str(target)), target)
-    except OSError as err:
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            built = Path(tmp) / target.name
+            proc = subprocess.run(
+                [cc, *flags, "-o", str(built), str(SOURCE)], capture_output=True, text=True, timeout=120
+            )
+            if proc.returncode != 0:
+                log.warning(
+                    "native Refine kernels not built (%s failed; the filter uses PyTorch ops): %s",
+                    cc,
+                    (proc.stderr or proc.stdout).strip()[-2000:],
+                )
+                return None
+            os.chmod(built, 0o700)  # whatever the umask: writable by this user only
+            sidecar = Path(tmp) / (target.name + HASH_SUFFIX)
+            sidecar.write_text(hashlib.sha256(built.read_bytes()).hexdigest() + "\n")
+            os.chmod(sidecar, 0o600)
+            # hash first, then the library: a concurrent process sees a pair that matches, or a mismatch it
+            # rebuilds; each rename is atomic
+            os.replace(sidecar, target.with_name(target.name + HASH_SUFFIX))
+            os.replace(built, target)
+    except (OSError, subprocess.SubprocessError) as err:
+        log.warning("native Refine kernels not built (%s; the filter uses PyTorch ops)", err)
+        return None
+    try:
+        return _load_verified(target)
+    except (OSError, _Unverified) as err:
         log.warning("native Refine kernels not loaded from %s (%s; the filter uses PyTorch ops)", target, err)
         return None
+
+
+HASH_SUFFIX = ".sha256"
+
+
+class _Unverified(Exception):
+    """A library whose content does not match the hash recorded when it was built (or has none)."""
+
+
+def private_folder(path: Path) -> Path:
+    """Make ``path`` (mode ``0700``, parents as needed) or check an existing one: a directory owned by this
+    user and not writable by group or others. Raises :class:`OSError` saying what is wrong and what to do."""
+    path = Path(path)
+    if not path.exists():
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(path, 0o700)  # the umask may only take bits away; make it exactly 0700
+    st = os.stat(path)
+    if not stat.S_ISDIR(st.st_mode):
+        raise OSError(f"{path} is not a folder")
+    if st.st_uid != os.getuid():
+        raise OSError(
+            f"the cache folder {path} belongs to user id {st.st_uid}, not to this user ({os.getuid()}); "
+            "whoever owns it could put code into this process: set RIG_CACHE_DIR to a folder of your own"
+        )
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise OSError(
+            f"the cache folder {path} is writable by others (mode {stat.S_IMODE(st.st_mode):o}); "
+            f"run `chmod 700 {path}` or set RIG_CACHE_DIR to a private folder"
+        )
+    return path
+
+
+def _load_verified(target: Path) -> NativeKernels:
+    """Load ``target`` after checking that its content matches ``<target>.sha256``. On Linux the very file
+    that was hashed is loaded (through ``/proc/self/fd``), so it cannot be swapped in between."""
+    sidecar = target.with_name(target.name + HASH_SUFFIX)
+    try:
+        expected = sidecar.read_text().strip()
+    except OSError as err:
+        raise _Unverified(f"{target} has no recorded hash ({sidecar.name})") from err
+    fd = os.open(target, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if (
+            not stat.S_ISREG(st.st_mode)
+            or st.st_uid != os.getuid()
+            or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+        ):
+            raise _Unverified(f"{target} is not a regular file of this user writable only by it")
+        h = hashlib.sha256()
+        with os.fdopen(os.dup(fd), "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        if h.hexdigest() != expected:
+            raise _Unverified(f"{target} does not match the hash recorded when it was built")
+        via_fd = f"/proc/self/fd/{fd}"
+        name = via_fd if platform.system() == "Linux" and os.path.exists(via_fd) else str(target)
+        return NativeKernels(ctypes.CDLL(name), target)
+    finally:
+        os.close(fd)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,7 +96,8 @@ def test_build_from_scratch_into_the_cache_dir(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path))
     k = native._load()
     assert k is not None and k.path.parent == tmp_path / "kernels" and k.path.is_file()
-    assert not [p for p in k.path.parent.iterdir() if p != k.path]  # no temporary left behind
+    sidecar = k.path.with_name(k.path.name + ".sha256")
+    assert sorted(k.path.parent.iterdir()) == sorted([k.path, sidecar])  # no temporary left behind
     again = native._load()  # the built file is reused
     assert again is not None and again.path == k.path
     w, u = torch.ones(1, 1, 3), torch.ones(1, 3, 2)
@@ -215,3 +218,78 @@ def test_an_unwritable_cache_is_a_warning(tmp_path, monkeypatch, caplog) -> None
     with caplog.at_level(logging.WARNING, logger="virdo.native"):
         assert native._load() is None
     assert "not built" in caplog.text
+
+
+@needs_cc
+def test_the_cache_folders_are_made_private(tmp_path, monkeypatch) -> None:
+    import stat
+
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    old = os.umask(0o002)  # a permissive umask (user private groups): the folders are 0700 anyway
+    try:
+        k = native._load()
+    finally:
+        os.umask(old)
+    assert k is not None
+    for d in (tmp_path / "cache", tmp_path / "cache" / "kernels"):
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700, d
+
+
+@needs_cc
+@pytest.mark.parametrize("which", ["cache", "kernels"])
+def test_a_cache_folder_writable_by_others_is_refused(tmp_path, monkeypatch, caplog, which) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    (tmp_path / "cache" / "kernels").mkdir(parents=True)
+    (tmp_path / "cache" / ("kernels" if which == "kernels" else "")).chmod(0o777)
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        assert native._load() is None
+    assert "writable by others (mode 777)" in caplog.text and "chmod 700" in caplog.text
+    assert not list((tmp_path / "cache" / "kernels").iterdir()), "nothing built or loaded there"
+
+
+@needs_cc
+def test_a_cache_folder_of_another_user_is_refused(tmp_path, monkeypatch, caplog) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    (tmp_path / "cache").mkdir(mode=0o700)
+    someone_else = os.stat(tmp_path / "cache").st_uid + 1
+    monkeypatch.setattr(native.os, "getuid", lambda: someone_else)  # the folder now belongs to another user
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        assert native._load() is None
+    assert "belongs to user id" in caplog.text and "RIG_CACHE_DIR" in caplog.text
+    assert not (tmp_path / "cache" / "kernels").exists()
+
+
+@needs_cc
+@pytest.mark.parametrize("tamper", ["replaced", "no_hash"])
+def test_a_library_that_does_not_match_its_hash_is_never_loaded(
+    tmp_path, monkeypatch, caplog, tamper
+) -> None:
+    monkeypatch.setenv("RIG_CACHE_DIR", str(tmp_path / "cache"))
+    k = native._load()
+    assert k is not None
+    good = k.path.read_bytes()
+    sidecar = k.path.with_name(k.path.name + ".sha256")
+    if tamper == "replaced":
+        k.path.write_bytes(good[:-1] + bytes([good[-1] ^ 0xFF]))  # one byte changed after the build
+    else:
+        sidecar.unlink()
+    loaded: list[bytes] = []
+    real_cdll = native.ctypes.CDLL
+
+    def spy(name, *a, **kw):
+        loaded.append(Path(name).read_bytes())
+        return real_cdll(name, *a, **kw)
+
+    monkeypatch.setattr(native.ctypes, "CDLL", spy)
+    with caplog.at_level(logging.WARNING, logger="virdo.native"):
+        again = native._load()
+    assert ("does not match" if tamper == "replaced" else "no recorded hash") in caplog.text
+    assert "rebuilding" in caplog.text
+    assert again is not None and len(loaded) == 1
+    import hashlib
+
+    assert hashlib.sha256(loaded[0]).hexdigest() == sidecar.read_text().strip(), (
+        "only a verified file is loaded"
+    )
+    w, u = torch.ones(1, 1, 3), torch.ones(1, 3, 2)
+    assert again.small_k(w, u).float().tolist() == [[[3.0, 3.0]]]
