@@ -432,7 +432,13 @@ def register_sim_catalogue(name: str, models: Callable[[], Iterable[str]]) -> No
     _SIM_CATALOGUES[name] = models
 
 
+_discovered = False  # the installed entry points were loaded (once per process: ~10 ms each time)
+
+
 def _discover_sim_catalogues() -> None:
+    global _discovered
+    if _discovered:
+        return
     for ep in entry_points(group=SIM_CATALOGUE_GROUP):
         if ep.name in _SIM_CATALOGUES:
             continue
@@ -442,6 +448,7 @@ def _discover_sim_catalogues() -> None:
             raise ConfigError(
                 f"the sim catalogue {ep.name!r} ({ep.value}) could not be loaded: {type(err).__name__}: {err}"
             ) from err
+    _discovered = True
 
 
 def sim_models() -> list[str]:

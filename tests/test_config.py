@@ -226,6 +226,7 @@ def test_no_registered_sim_catalogue_is_a_clear_error(tmp_path: Path, monkeypatc
     import rig.config as rc
 
     monkeypatch.setattr(rc, "_SIM_CATALOGUES", {})
+    monkeypatch.setattr(rc, "_discovered", False)
     monkeypatch.setattr(rc, "entry_points", lambda group: [])
     raw = minimal_raw_config()
     assert load_config(write(tmp_path, raw)).objects == {}, "no sim_model named: nothing to look up"
@@ -243,6 +244,7 @@ def test_a_broken_sim_catalogue_plugin_is_a_clear_error(tmp_path: Path, monkeypa
             raise ImportError("No module named 'nowhere'")
 
     monkeypatch.setattr(rc, "_SIM_CATALOGUES", {})
+    monkeypatch.setattr(rc, "_discovered", False)
     monkeypatch.setattr(rc, "entry_points", lambda group: [Broken()])
     raw = minimal_raw_config()
     raw["objects"] = {"spoon": {"kind": "spatula", "sim_model": "spatula_1"}}
