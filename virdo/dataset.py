@@ -568,7 +568,20 @@ def build_training_data(
     rng = np.random.default_rng(opts.seed)
     nominal, contact, splits = sort_sessions(sessions)
     wanted = sorted(o for o in contact if opts.include_test_objects or splits.get(o) != "test")
+    empty = {}  # objects whose every episode was skipped: left out, said why
+    for obj in [o for o in wanted if not contact[o]]:
+        left_out = [st for se in sessions if se.object_id == obj for _p, st in se.skipped]
+        if left_out:
+            empty[obj] = f"{len(left_out)} skipped: {', '.join(sorted(set(left_out)))}"
+            say(f"dataset: {obj}: no complete episode ({empty[obj]}); left out")
+    wanted = [o for o in wanted if o not in empty]
     if not wanted:
+        if empty:
+            raise RecordingError(
+                f"{root}: no complete episode of any training object ("
+                + "; ".join(f"{o}: {why}" for o, why in empty.items())
+                + "); pass --include-aborted to train on aborted ones"
+            )
         raise RecordingError(
             f"{root}: no contact trajectories of training objects (spatula_table, wok, bike_chain)"
         )
@@ -577,12 +590,6 @@ def build_training_data(
     train: list[TrajectoryData] = []
     test: list[TrajectoryData] = []
     for oi, obj in enumerate(wanted):
-        left_out = [st for se in sessions if se.object_id == obj for _p, st in se.skipped]
-        if not contact[obj] and left_out:
-            raise RecordingError(
-                f"{root}: object {obj!r} has no complete episode ({len(left_out)} skipped: "
-                f"{', '.join(sorted(set(left_out)))}); pass --include-aborted to train on aborted ones"
-            )
         scan = scan_norm = None
         if needs_nominal(contact[obj], sessions):
             if not nominal.get(obj):

@@ -159,12 +159,20 @@ def test_only_complete_episodes_are_read_and_the_rest_is_counted(tmp_path: Path)
 def test_an_object_with_only_aborted_episodes_says_so(tmp_path: Path) -> None:
     root = make_recordings(tmp_path / "rec", episodes=0)
     _odd_episode(next(root.glob("*_spatula_table_*")), 0)
+    said: list[str] = []
     with pytest.raises(
-        RecordingError, match=r"'spatula_1'.*no complete episode.*1 skipped.*--include-aborted"
+        RecordingError, match=r"no complete episode .*spatula_1: 1 skipped: aborted.*--include-aborted"
     ):
-        build_training_data(root, OPTS, say=lambda *_: None)
+        build_training_data(root, OPTS, say=said.append)
+    assert "dataset: spatula_1: no complete episode (1 skipped: aborted); left out" in said
     data, _ = build_training_data(root, replace(OPTS, include_aborted=True), say=lambda *_: None)
     assert len(data.train_trajectories) == 1
+    # with another object that has complete episodes, this one is left out (and said so), not fatal
+    _chain_session(root, "20260101-000900_bike_chain_bike_chain", None, 2)
+    said.clear()
+    data, _ = build_training_data(root, OPTS, say=said.append)
+    assert data.object_ids == ["bike_chain"]
+    assert "dataset: spatula_1: no complete episode (1 skipped: aborted); left out" in said
 
 
 def test_an_aborted_nominal_scan_is_never_the_nominal_shape(tmp_path: Path) -> None:
