@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 
+from protocols import PROTOCOLS
 from rig import __version__
 from rig.errors import RigError
 
@@ -103,7 +104,9 @@ def up(
 
 @app.command("collect")
 def collect_cmd(
-    protocol: Annotated[str, typer.Option("--protocol", help="spatula_table, wok or nominal_scan.")],
+    protocol: Annotated[
+        str, typer.Option("--protocol", help=f"The protocol: {', '.join(sorted(PROTOCOLS))}.")
+    ],
     rig: RigOption = None,
     object_id: Annotated[str | None, typer.Option("--object", help="Object id from the config.")] = None,
     episodes: Annotated[int | None, typer.Option(help="Episodes (default: the protocol's, e.g. 28).")] = None,
@@ -122,10 +125,19 @@ def collect_cmd(
     split: Annotated[
         str | None, typer.Option("--split", help="bike_chain: train (the grid) or test (random positions).")
     ] = None,
+    params: Annotated[
+        Path | None,
+        typer.Option(
+            "--params",
+            help="YAML file of protocol parameters (the keys of protocols/<protocol>.yaml) overriding the "
+            "protocol's defaults; --episodes, --steps and --split override the file.",
+        ),
+    ] = None,
 ) -> None:
     """Run a protocol on the rig and record it (one MCAP file per episode).
 
-    Example: ``rig collect --protocol spatula_table --episodes 2`` then ``rig train recordings/``
+    Example: ``rig collect --protocol spatula_table --episodes 2`` then ``rig train recordings/``;
+    ``rig collect --protocol bike_chain --params chain.yaml`` with ``grid_n: 3`` in chain.yaml
     """
     from rig.collect import collect
 
@@ -139,6 +151,7 @@ def collect_cmd(
         out=out,
         resume=resume,
         split=split,
+        params=params,
     )
     done = [e for e in result.episodes if not e["aborted"]]
     typer.echo(
@@ -174,8 +187,19 @@ def train_cmd(
             help="Also train the w/o-c_t ablation (no contact latent) into RUN/wo_contact/ for rig eval.",
         ),
     ] = False,
+    include_aborted: Annotated[
+        bool,
+        typer.Option(
+            "--include-aborted",
+            help="Also train on aborted episodes (stopped early; their steps up to the stop). "
+            "Default: complete episodes only.",
+        ),
+    ] = False,
 ) -> None:
     """Train VIRDO++ on recorded sessions: stage 1 (object module), then stage 2 (dynamics).
+
+    Only complete episodes are read (aborted ones with --include-aborted; unfinished ones never), and
+    it says how many it skipped and why.
 
     Example: ``rig collect --protocol spatula_table`` then ``rig train recordings/``. Multi-GPU:
     ``torchrun --nproc_per_node=4 $(which rig) train recordings/ --device cuda --preset paper``
@@ -184,7 +208,7 @@ def train_cmd(
 
     import yaml
 
-    from virdo.dataset import build_training_data, write_split
+    from virdo.dataset import DatasetOptions, build_training_data, read_split, write_split
     from virdo.evaluate import ABLATION_DIR
     from virdo.train import PRESETS, TrainConfig, describe_stage, train
 
@@ -206,10 +230,14 @@ def train_cmd(
         cfg = TrainConfig.preset(preset, overrides)
     except ValueError as err:
         raise RigError(f"--config {config}: {err}") from err
-    dataset, normalization = build_training_data(data, say=lambda msg: typer.echo(msg, err=True))
+    if resume is not None and not include_aborted:
+        include_aborted = bool((read_split(resume) or {}).get("include_aborted", False))  # as the run began
+    dataset, normalization = build_training_data(
+        data, DatasetOptions(include_aborted=include_aborted), say=lambda msg: typer.echo(msg, err=True)
+    )
     run_dir = resume or out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}_{preset}"
     if resume is None:
-        write_split(run_dir, dataset, data)
+        write_split(run_dir, dataset, data, include_aborted=include_aborted)
     result = train(dataset, cfg, run_dir, device, resume=resume is not None, normalization=normalization)
     typer.echo(
         f"train: done, {result.global_step} steps; run folder {result.run_dir} "

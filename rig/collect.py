@@ -5,8 +5,10 @@ The flow for one call (see :func:`collect`):
 1. load the rig config and the protocol (YAML defaults, then ``--episodes``/``--steps``);
 2. reach the devices over Zenoh; on the simulated rig start them in a ``rig up`` child process when they
    are not alive yet, and stop them at the end;
-3. for a contact protocol, find the object's nominal scan in the output folder, or run ``nominal_scan``
-   first (and say so): its normalization is used for every step;
+3. for a contact protocol, find the object's newest complete nominal scan in the output folder (with
+   ``--resume``: the one the session named), or run ``nominal_scan`` first (and say so): its normalization
+   is used for every step, and its content hash is recorded with the session and every episode, so
+   training uses exactly that scan;
 4. make a new session folder (or continue one with ``--resume``), write ``session.yaml``, and record each
    episode while the protocol runs, with the safety monitor always on.
 
@@ -37,6 +39,7 @@ from rig import __version__, bus
 from rig import messages as m
 from rig.client import RigClient, SafetyMonitor
 from rig.config import RigConfig, load_config
+from rig.contract import session_protocol
 from rig.errors import BusTimeoutError, ConfigError, DeviceError, RecordingError, RigError, SafetyError
 
 
@@ -100,10 +103,15 @@ def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus
 
 
 # --- nominal scans --------------------------------------------------------------------------------
-def find_nominal(out_dir: Path, object_id: str) -> Path | None:
-    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir``."""
+def nominal_scans(out_dir: Path, object_id: str) -> list[Path]:
+    """The complete nominal_scan episodes of ``object_id`` in the sessions of ``out_dir``, oldest first (by
+    the session's ``created`` time, then by episode index). Aborted, unfinished or unreadable scans are
+    never among them."""
+    from rig.contract import COMPLETE, episode_files
+    from rig.recording import episode_state
+
     if not out_dir.is_dir():
-        return None
+        return []
     found = []
     for meta in out_dir.glob("*/session.yaml"):
         try:
@@ -111,10 +119,50 @@ def find_nominal(out_dir: Path, object_id: str) -> Path | None:
         except yaml.YAMLError:
             continue
         if session_protocol(info) == "nominal_scan" and info.get("object") == object_id:
-            ep = meta.parent / "episode_0000.mcap"
-            if ep.is_file():
-                found.append((str(info.get("created", "")), ep))
-    return max(found)[1] if found else None
+            for index, ep in episode_files(meta.parent).items():
+                if episode_state(ep) == COMPLETE:
+                    found.append((str(info.get("created", "")), str(meta.parent), index, ep))
+    return [ep for *_key, ep in sorted(found)]
+
+
+def find_nominal(out_dir: Path, object_id: str) -> Path | None:
+    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir`` (:func:`nominal_scans`):
+    an aborted newer scan never hides an older complete one."""
+    scans = nominal_scans(out_dir, object_id)
+    return scans[-1] if scans else None
+
+
+def nominal_reference(nominal_episode: Path, out_dir: Path) -> dict[str, str]:
+    """What a contact session records about the nominal scan that normalizes it: ``{"sha256": ..., "episode":
+    ...}`` (:func:`rig.recording.nominal_sha256`; the path relative to ``out_dir`` where it is inside)."""
+    from rig.recording import nominal_sha256
+
+    try:
+        rel = str(nominal_episode.resolve().relative_to(out_dir.resolve()))
+    except ValueError:
+        rel = str(nominal_episode)
+    return {"sha256": nominal_sha256(nominal_episode), "episode": rel}
+
+
+def _resumed_nominal(session_dir: Path, object_id: str) -> Path | None:
+    """The nominal scan a resumed contact session was normalized by (``extra.nominal.sha256`` of its
+    session.yaml), looked up among the scans next to it; ``None`` for a session that recorded none."""
+    from rig.contract import SESSION_NOMINAL, session_extra
+    from rig.recording import nominal_sha256
+
+    info = yaml.safe_load((session_dir / "session.yaml").read_text()) or {}
+    ref = session_extra(info).get(SESSION_NOMINAL)
+    if not isinstance(ref, dict) or not ref.get("sha256"):
+        return None
+    for ep in reversed(nominal_scans(session_dir.parent, object_id)):
+        if nominal_sha256(ep) == ref["sha256"]:
+            return ep
+    raise RecordingError(
+        f"--resume {session_dir}: its steps were normalized by the nominal scan {ref.get('episode')} "
+        f"(sha256 {str(ref['sha256'])[:12]}...), which is not a complete nominal_scan episode in "
+        f"{session_dir.parent}/; put that session back next to it (a new scan would normalize the new "
+        "episodes differently)"
+    )
 
 
 def load_normalization(nominal_episode: Path):
@@ -126,12 +174,6 @@ def load_normalization(nominal_episode: Path):
     if meta is None:
         raise RecordingError(f"{nominal_episode}: no 'normalization' metadata; re-run nominal_scan")
     return Normalization(float(meta["scale"]), np.array([float(v) for v in meta["offset"].split(",")]))
-
-
-def session_protocol(info: dict) -> str | None:
-    """The protocol name in a parsed session.yaml."""
-    proto = info.get("protocol")
-    return proto.get("name") if isinstance(proto, dict) else proto
 
 
 # --- the run --------------------------------------------------------------------------------------
@@ -154,20 +196,26 @@ def collect(
     out: Path = Path("recordings"),
     resume: Path | None = None,
     split: str | None = None,
+    params: Path | None = None,
     progress: bool = True,
     say=print,
 ) -> CollectResult:
-    """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input."""
+    """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input.
+
+    Protocol parameters: ``protocols/<name>.yaml``'s defaults, then the ``params`` YAML file (``--params``,
+    the same keys), then ``episodes``/``steps``/``split``; the result is recorded in session.yaml."""
+    from protocols.base import read_params_file
+
     cfg = load_config(rig)
     cls = get_protocol(protocol_name)
-    overrides = {
-        k: v for k, v in {"episodes": episodes, "steps": steps, "split": split}.items() if v is not None
-    }
+    flags = {k: v for k, v in {"episodes": episodes, "steps": steps, "split": split}.items() if v is not None}
     known = {f.name for f in dataclasses.fields(cls.Params)}
-    for name in [k for k in overrides if k not in known]:
-        if name == "split" or (overrides[name] is not None and name != "episodes"):
+    for name in [k for k in flags if k not in known]:
+        if name == "split" or (flags[name] is not None and name != "episodes"):
             raise ConfigError(f"--{name} does not apply to the {cls.name} protocol")
-    protocol: Protocol = cls.from_overrides(overrides)
+    overrides = {**(read_params_file(params, cls.Params, cls.name) if params is not None else {}), **flags}
+    source = f"--params {params}" if params is not None else ""
+    protocol: Protocol = cls.from_overrides(overrides, source=source)
     object_id = object_id or default_object(cfg, protocol)
     cfg.object(object_id)  # an unknown object is a clear error before anything moves
     if resume is not None:
@@ -190,20 +238,31 @@ def collect(
             try:
                 normalization = None
                 nominal_session = None
+                nominal_ref = None
                 if protocol.needs_contact:
-                    nominal = find_nominal(out, object_id)
+                    nominal = _resumed_nominal(session_dir, object_id) if resume is not None else None
+                    nominal = nominal or find_nominal(out, object_id)
                     if nominal is None:
-                        say(f"collect: no nominal scan of {object_id} in {out}/: running nominal_scan first")
+                        say(
+                            f"collect: no complete nominal scan of {object_id} in {out}/: "
+                            "running nominal_scan first"
+                        )
                         nominal_protocol = get_protocol("nominal_scan").from_overrides({})
-                        nominal_session = _run_session(
-                            run, nominal_protocol, object_id, None, 0, 1
-                        ).session_dir
+                        scanned = _run_session(run, nominal_protocol, object_id, None, 0, 1)
+                        nominal_session = scanned.session_dir
+                        if scanned.aborted:
+                            why, kept = scanned.aborted[0]["aborted"], scanned.aborted[0]["file"]
+                            raise RecordingError(
+                                f"the nominal scan of {object_id} was aborted ({why}); its file {kept} is "
+                                "kept; nothing else was recorded"
+                            )
                         nominal = nominal_session / "episode_0000.mcap"
                     normalization = load_normalization(nominal)
+                    nominal_ref = nominal_reference(nominal, out)
                 if resume is None:
                     session_dir, start_index = None, 0
                 result = _run_session(
-                    run, protocol, object_id, session_dir, start_index, n_episodes, normalization
+                    run, protocol, object_id, session_dir, start_index, n_episodes, normalization, nominal_ref
                 )
                 result.nominal_session = nominal_session
             finally:
@@ -216,7 +275,7 @@ def collect(
 
 
 def _check_resume(resume: Path, protocol: Protocol, object_id: str) -> tuple[Path, int]:
-    from rig.recorder import next_episode_index
+    from rig.recording import next_episode_index
 
     meta = resume / "session.yaml"
     if not meta.is_file():
@@ -256,8 +315,20 @@ def _run_session(
     start_index: int,
     n_episodes: int,
     normalization=None,
+    nominal_ref: dict[str, str] | None = None,
 ) -> CollectResult:
-    """Record episodes ``start_index .. n_episodes - 1`` of ``protocol`` into a (new) session folder."""
+    """Record episodes ``start_index .. n_episodes - 1`` of ``protocol`` into a (new) session folder.
+    ``nominal_ref`` (:func:`nominal_reference`) names the nominal scan behind ``normalization``: it goes
+    into session.yaml (``extra.nominal``) and every episode's metadata (``nominal_sha256``,
+    ``nominal_episode``)."""
+    from rig.contract import (
+        EPISODE_NOMINAL_EPISODE,
+        EPISODE_NOMINAL_SHA256,
+        EPISODE_SPLIT,
+        EPISODE_SURFACE,
+        SESSION_NOMINAL,
+    )
+
     cfg, client, monitor, watcher = run.cfg, run.client, run.monitor, run.watcher
     seed, out, stop, progress, say = run.seed, run.out, run.stop, run.progress, run.say
     from rig.processing import Normalization, ProcessingError, normalization_from_nominal
@@ -278,8 +349,22 @@ def _run_session(
             parameters=protocol.params_dict(),
             seed=seed,
             object_id=object_id,
-            extra={"software_version": __version__, "rig_config_file": str(cfg.source)},
+            extra={
+                "software_version": __version__,
+                "rig_config_file": str(cfg.source),
+                **({SESSION_NOMINAL: dict(nominal_ref)} if nominal_ref else {}),
+            },
         )
+    episode_meta: dict[str, str] = {}
+    if nominal_ref:
+        episode_meta |= {
+            EPISODE_NOMINAL_SHA256: nominal_ref["sha256"],
+            EPISODE_NOMINAL_EPISODE: nominal_ref["episode"],
+        }
+    if isinstance(getattr(protocol.params, "split", None), str):  # the protocol's own split (bike_chain)
+        episode_meta[EPISODE_SPLIT] = protocol.params.split
+    if protocol.needs_contact:  # the surface the tool touches: rig eval scores the contact line on it
+        episode_meta[EPISODE_SURFACE] = protocol.surface
     result = CollectResult(session_dir)
     if cfg.is_simulated:
         client.mount(object_id, protocol.surface)
@@ -322,7 +407,14 @@ def _run_session(
             monitor.clear()
             rng = np.random.default_rng([seed, episode])
             recorder.start_episode(
-                episode, {"protocol": protocol.name, "object": object_id, "episode": episode, "seed": seed}
+                episode,
+                {
+                    "protocol": protocol.name,
+                    "object": object_id,
+                    "episode": episode,
+                    "seed": seed,
+                    **episode_meta,
+                },
             )
             norm = normalization if normalization is not None else Normalization(1.0, np.zeros(3))
 
