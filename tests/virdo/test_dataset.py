@@ -153,9 +153,7 @@ def test_only_complete_episodes_are_read_and_the_rest_is_counted(tmp_path: Path)
     assert "skipped 3 of 8 episode file(s)" in line, line
     assert "1 aborted" in line and "--include-aborted" in line, line
     assert "1 unfinished" in line and "1 unreadable" in line, line
-    wrenches = {
-        float(st.wrench[2]) for t in _trajectories(data) for st in t.steps
-    }
+    wrenches = {float(st.wrench[2]) for t in _trajectories(data) for st in t.steps}
     assert 7.0 not in wrenches and 9.0 not in wrenches, "no step of the aborted or the unfinished episode"
     said.clear()
     data, _ = build_training_data(root, replace(OPTS, include_aborted=True), say=said.append)
