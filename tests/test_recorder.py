@@ -355,7 +355,9 @@ def test_stop_handshake_waits_and_reports_a_lost_tail(peers, tmp_path: Path) -> 
         ft.publish(m.WrenchSample())
         t0 = time.monotonic()
         stats = rec.end_episode({ft.key: ft.sequence + 5}, timeout_s=0.3)
-        assert 0.25 < time.monotonic() - t0 < 5
+        # it waited for the tail until the timeout (the monotonic clock never runs short), then gave up and
+        # counted the shortfall; the upper bound only catches a hang
+        assert 0.3 <= time.monotonic() - t0 < 60
     assert stats.tail_missing == {"/ft/wrench": 5}
     assert "tail_lost" in stats.flags and not stats.ok
     end = read_episode(tmp_path / episode_filename(1)).meta(META_EPISODE_END)

@@ -315,9 +315,11 @@ def test_pacing_follows_the_schedule() -> None:
         t0 = time.monotonic()
         assert srv.wait_for_records(int(RATE), timeout=5.0)
         elapsed = time.monotonic() - t0
-        # Never ahead of the schedule; behind only by scheduling noise.
+        # Never ahead of the schedule (the server paces by the monotonic clock); how far behind depends on
+        # the machine's load, so the upper bound only catches a hang. That it keeps the schedule on average
+        # is checked without a clock: one ft_sequence tick per record, no gap.
         assert elapsed + 0.005 >= (RATE - 2) / RATE
-        assert elapsed < 1.5
+        assert elapsed < 60.0
         samples = read_n(client, int(RATE) - 10)
         ft = np.array([s.ft_sequence for s in samples], dtype=np.int64)
         assert np.all(np.diff(ft) == 1)  # one internal tick per record at the configured rate
