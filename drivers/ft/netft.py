@@ -3,8 +3,8 @@
 What is here:
 
 * :class:`Calibration` and :func:`parse_calibration_xml`: the box's active calibration as read from
-  ``GET /netftapi2.xml`` (tags ``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu``) with the factors that turn
-  counts into newtons and newton-metres.
+  ``GET /netftapi2.xml`` (tags ``cfgcpf``, ``cfgcpt``, the unit names ``scfgfu``, ``scfgtu`` and the unit
+  codes ``cfgfu``, ``cfgtu``) with the factors that turn counts into newtons and newton-metres.
 * The RDT (Raw Data Transfer) codec. Everything is big-endian (network order):
 
   - request, 8 bytes: ``uint16 0x1234, uint16 command, uint32 sample_count`` (0 = stream until stopped);
@@ -47,11 +47,13 @@ import numpy as np
 
 __all__ = [
     "FORCE_UNITS_TO_N",
+    "FORCE_UNIT_CODES",
     "RDT_HEADER",
     "RDT_PORT",
     "RECORD_SIZE",
     "REQUEST_SIZE",
     "TORQUE_UNITS_TO_NM",
+    "TORQUE_UNIT_CODES",
     "Calibration",
     "CalibrationError",
     "FTStatusError",
@@ -70,11 +72,13 @@ __all__ = [
     "StatusBit",
     "StatusInfo",
     "decode_status",
+    "force_unit_code",
     "force_unit_scale",
     "pack_record",
     "pack_request",
     "parse_calibration_xml",
     "status_severity",
+    "torque_unit_code",
     "torque_unit_scale",
     "unpack_record",
     "unpack_records",
@@ -168,8 +172,30 @@ TORQUE_UNITS_TO_NM: dict[str, float] = {
 }
 
 
+#: The integer unit codes of the Net F/T's calibration (``cfgfu`` / ``cfgtu`` in ``/netftapi2.xml``, the
+#: same numbering as the force/torque unit bytes of its TCP calibration record): code -> unit name. The box
+#: reports each unit twice, as this code and as a name (``scfgfu`` / ``scfgtu``); the parser checks that
+#: the two agree. Numbering as ATI's Net F/T documentation lists the units (1 = lbf ... 6), cross-checked
+#: against the enumerations of an independent Net F/T client (netft-cpp: force lbf, N, klbf, kN, kgf as
+#: 1..5; torque lbf-in, lbf-ft, N-m, N-mm, kgf-cm, kN-m as 1..6); ``6 = gf`` is from ATI's list only.
+FORCE_UNIT_CODES: dict[int, str] = {1: "lbf", 2: "N", 3: "klbf", 4: "kN", 5: "kgf", 6: "gf"}
+TORQUE_UNIT_CODES: dict[int, str] = {1: "lbf-in", 2: "lbf-ft", 3: "N-m", 4: "N-mm", 5: "kgf-cm", 6: "kN-m"}
+
+
 def _normalise_unit(name: str) -> str:
     return "".join(ch for ch in name.strip().lower() if ch not in " -*.\u00b7/_")
+
+
+def force_unit_code(unit: str) -> int | None:
+    """The Net F/T's integer code of a force unit name (``"N"`` -> 2), None if the box has no such unit."""
+    scale = force_unit_scale(unit)
+    return next((c for c, n in FORCE_UNIT_CODES.items() if force_unit_scale(n) == scale), None)
+
+
+def torque_unit_code(unit: str) -> int | None:
+    """The Net F/T's integer code of a torque unit name (``"Nm"`` -> 3), None if the box has no such unit."""
+    scale = torque_unit_scale(unit)
+    return next((c for c, n in TORQUE_UNIT_CODES.items() if torque_unit_scale(n) == scale), None)
 
 
 def force_unit_scale(unit: str) -> float:
@@ -262,10 +288,12 @@ _MAX_XML_CHARS = 1_000_000
 def parse_calibration_xml(text: str | bytes) -> Calibration:
     """The active calibration from the text of ``/netftapi2.xml``.
 
-    Reads ``cfgcpf`` (counts per force unit), ``cfgcpt`` (counts per torque unit), ``scfgfu`` (force unit
-    name) and ``scfgtu`` (torque unit name), wherever they sit in the document. A malformed document, a
-    missing tag, an empty or non-numeric value, a non-positive count or an unknown unit raises
-    :class:`CalibrationError` naming the field.
+    Reads ``cfgcpf`` (counts per force unit), ``cfgcpt`` (counts per torque unit), the unit names
+    ``scfgfu``/``scfgtu`` and the integer unit codes ``cfgfu``/``cfgtu`` (:data:`FORCE_UNIT_CODES`,
+    :data:`TORQUE_UNIT_CODES`), wherever they sit in the document. A unit needs its name or its code; with
+    both, they must name the same unit (a box whose two disagree is not trusted). A malformed document, a
+    missing tag, an empty or non-numeric value, a non-positive count, an unknown unit or code, or a name and
+    a code that disagree raise :class:`CalibrationError` naming the field.
     """
     if len(text) > _MAX_XML_CHARS:
         raise CalibrationError(f"/netftapi2.xml is {len(text)} long; refusing more than {_MAX_XML_CHARS}")
@@ -274,9 +302,10 @@ def parse_calibration_xml(text: str | bytes) -> Calibration:
     except ET.ParseError as err:
         raise CalibrationError(f"/netftapi2.xml is not well-formed XML: {err}") from err
     fields: dict[str, str] = {}
+    wanted = ("cfgcpf", "cfgcpt", "scfgfu", "scfgtu", "cfgfu", "cfgtu")
     for element in root.iter():
         tag = element.tag.rsplit("}", 1)[-1] if isinstance(element.tag, str) else ""
-        if tag in ("cfgcpf", "cfgcpt", "scfgfu", "scfgtu") and tag not in fields:
+        if tag in wanted and tag not in fields:
             fields[tag] = (element.text or "").strip()
 
     def number(tag: str, meaning: str) -> float:
@@ -291,25 +320,40 @@ def parse_calibration_xml(text: str | bytes) -> Calibration:
             raise CalibrationError(f"<{tag}> ({meaning}) must be a positive finite number, got {raw!r}")
         return value
 
-    def unit(tag: str, meaning: str) -> str:
-        if tag not in fields:
-            raise CalibrationError(f"/netftapi2.xml has no <{tag}> ({meaning})")
-        if not fields[tag]:
-            raise CalibrationError(f"<{tag}> ({meaning}) is empty")
-        return fields[tag]
+    def unit(name_tag: str, code_tag: str, meaning: str, codes: dict[int, str], scale) -> str:
+        name = fields.get(name_tag)
+        code = fields.get(code_tag)
+        if name is None and code is None:
+            raise CalibrationError(
+                f"/netftapi2.xml has no <{name_tag}> ({meaning}) and no <{code_tag}> (its code)"
+            )
+        if name is not None and not name:
+            raise CalibrationError(f"<{name_tag}> ({meaning}) is empty")
+        if name is not None:
+            try:
+                scale(name)
+            except CalibrationError as err:
+                raise CalibrationError(f"<{name_tag}> ({meaning}): {err}") from err
+        if code is None:
+            return name  # type: ignore[return-value]
+        known = ", ".join(f"{c} = {n}" for c, n in codes.items())
+        try:
+            coded = codes[int(code)]
+        except (ValueError, KeyError):
+            raise CalibrationError(
+                f"<{code_tag}> ({meaning} code) must be one of {known}, got {code!r}"
+            ) from None
+        if name is not None and scale(name) != scale(coded):
+            raise CalibrationError(
+                f"/netftapi2.xml disagrees with itself: <{code_tag}> {code} means {coded}, but <{name_tag}> "
+                f"says {name!r}; check the box's active configuration (its web page) before trusting it"
+            )
+        return name if name is not None else coded
 
     cpf = number("cfgcpf", "counts per force unit")
     cpt = number("cfgcpt", "counts per torque unit")
-    fu = unit("scfgfu", "force unit")
-    tu = unit("scfgtu", "torque unit")
-    try:
-        force_unit_scale(fu)
-    except CalibrationError as err:
-        raise CalibrationError(f"<scfgfu> (force unit): {err}") from err
-    try:
-        torque_unit_scale(tu)
-    except CalibrationError as err:
-        raise CalibrationError(f"<scfgtu> (torque unit): {err}") from err
+    fu = unit("scfgfu", "cfgfu", "force unit", FORCE_UNIT_CODES, force_unit_scale)
+    tu = unit("scfgtu", "cfgtu", "torque unit", TORQUE_UNIT_CODES, torque_unit_scale)
     return Calibration(cpf, cpt, fu, tu)
 
 

@@ -2,8 +2,11 @@
 
 :class:`SimNetFTServer` serves
 
-* ``GET /netftapi2.xml``: the calibration (``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu`` and a few
-  descriptive fields); any other path answers 404;
+* ``GET /netftapi2.xml``: the calibration as the box documents it: counts per unit (``cfgcpf``,
+  ``cfgcpt``), each unit both as its integer code (``cfgfu``, ``cfgtu``) and as its name (``scfgfu``,
+  ``scfgtu``), the active configuration and calibration (``setcfgsel``, ``cfgcalsel``), the product name
+  (``prodname``, which pynetft requires), the RDT rate and buffer size (``comrdtrate``, ``comrdtbsiz``);
+  any other path answers 404;
 * RDT on UDP: start real-time streaming (command 2) or buffered streaming (3; ``buffer_size`` records per
   datagram), continuous (``sample_count`` 0) or for ``sample_count`` records, stop (0) and software bias
   (0x42). Records go to the address the start request came from. Each start begins a new output stream whose
@@ -18,9 +21,10 @@ a sinusoid with period 10-30 min whose peak rate is at most the given value) and
 all three come from ``seed``, so biasing matters and runs repeat. The software bias subtracts the reading at
 that moment (drift, offset and that sample's noise included) from every later reading, like the box.
 
-Pacing: record ``k`` of a stream is due at ``t_start + k / rate_hz`` on the monotonic clock; the thread
-sleeps until the next due time and, when it wakes late, sends every record that is due back to back, so
-the average rate does not drift.
+Pacing: record ``k`` of a stream is due at ``t_start + k / rate_hz`` on the monotonic clock. A datagram
+goes out when its last record is due (the record itself in real-time mode, the ``buffer_size``-th in
+buffered mode): the thread sleeps until then (waking for requests at least every 50 ms) and, when it wakes
+late, sends everything that is due back to back, so the average rate does not drift.
 
 Fault injection (:class:`NetFTFaults`, attribute ``faults``, may be changed while serving) drops every k-th
 record or given sequences, duplicates or reorders given sequences, sets a status word, serves a malformed or
@@ -53,12 +57,16 @@ from xml.sax.saxutils import escape
 import numpy as np
 
 from drivers.ft.netft import (
+    FORCE_UNIT_CODES,
     RDT_HEADER,
     REQUEST_SIZE,
+    TORQUE_UNIT_CODES,
     Calibration,
     RdtCommand,
     StatusBit,
+    force_unit_code,
     pack_record,
+    torque_unit_code,
 )
 
 __all__ = ["NetFTFaults", "SimFTSensor", "SimNetFTServer", "WrenchSource", "calibration_xml", "main"]
@@ -202,10 +210,29 @@ def calibration_xml(
     rate_hz: float = 7000.0,
     buffer_size: int = 40,
 ) -> str:
-    """The ``/netftapi2.xml`` document the simulated box serves (the tags clients read, and a few more)."""
+    """The ``/netftapi2.xml`` document the simulated box serves: the tags clients read (ATI's own demo
+    reads ``setcfgsel``, ``cfgcalsel``, ``cfgcpf``, ``cfgcpt``, ``comrdtrate``; pynetft ``prodname``,
+    ``cfgcpf``, ``cfgcpt``, ``scfgfu``, ``scfgtu``; rig's client the counts, names and codes), with each unit
+    as its integer code and its name, as the box reports them.
+
+    Raises ``ValueError`` for a unit the box cannot report (no Net F/T unit code).
+    """
 
     def num(v: float) -> str:
         return str(int(v)) if float(v).is_integer() else repr(float(v))
+
+    fu = force_unit_code(calibration.force_units)
+    tu = torque_unit_code(calibration.torque_units)
+    if fu is None:
+        raise ValueError(
+            f"a Net F/T reports force in {', '.join(FORCE_UNIT_CODES.values())}, "
+            f"not {calibration.force_units!r}"
+        )
+    if tu is None:
+        raise ValueError(
+            f"a Net F/T reports torque in {', '.join(TORQUE_UNIT_CODES.values())}, "
+            f"not {calibration.torque_units!r}"
+        )
 
     return (
         '<?xml version="1.0" encoding="utf-8"?>\n'
@@ -214,6 +241,9 @@ def calibration_xml(
         f"<setserial>{escape(serial)}</setserial>\n"
         "<setcfgsel>0</setcfgsel>\n"
         "<cfgnam>rig sim</cfgnam>\n"
+        "<cfgcalsel>0</cfgcalsel>\n"
+        f"<cfgfu>{fu}</cfgfu>\n"
+        f"<cfgtu>{tu}</cfgtu>\n"
         f"<cfgcpf>{num(calibration.counts_per_force)}</cfgcpf>\n"
         f"<cfgcpt>{num(calibration.counts_per_torque)}</cfgcpt>\n"
         f"<scfgfu>{escape(calibration.force_units)}</scfgfu>\n"
@@ -297,6 +327,7 @@ class SimNetFTServer:
         if not 1 <= buffer_size <= 1800:
             raise ValueError(f"buffer_size must be 1..1800 records (one datagram), got {buffer_size}")
         self.calibration = Calibration(counts_per_force, counts_per_torque, force_units, torque_units)
+        calibration_xml(self.calibration)  # a unit the real box cannot report is refused here
         self.rate_hz = float(rate_hz)
         self.buffer_size = int(buffer_size)
         self.faults = faults if faults is not None else NetFTFaults()
@@ -503,7 +534,9 @@ class SimNetFTServer:
             if stream is None:
                 select.select([sock], [], [], 0.05)
                 continue
-            due = stream.start_ns + int(stream.produced * self._period_ns)
+            # the next datagram goes out when its last record is due: sleep until then (a buffered
+            # datagram of 40 records at 7 kHz is 5.7 ms away; waking for its first record would spin)
+            due = self._next_send_due(stream)
             now = time.monotonic_ns()
             if due > now:
                 select.select([sock], [], [], min((due - now) * 1e-9, 0.05))
@@ -594,6 +627,23 @@ class SimNetFTServer:
             return
         self.packets_sent += 1
         self.records_sent += records
+
+    def _next_send_due(self, stream: _Stream) -> int:
+        """Monotonic ns at which the next datagram of ``stream`` is due: when its last record is."""
+        per_packet = self.buffer_size if stream.command == RdtCommand.START_BUFFERED else 1
+        n = per_packet if stream.remaining is None else max(1, min(per_packet, stream.remaining))
+        return stream.start_ns + int((stream.produced + n - 1) * self._period_ns)
+
+    def rdt_cpu_s(self) -> float | None:
+        """CPU seconds the RDT thread (the streaming loop) has used, or None where the platform cannot
+        tell (``time.pthread_getcpuclockid`` is Unix only)."""
+        ident = self._rdt_thread.ident
+        if ident is None or not hasattr(time, "pthread_getcpuclockid"):
+            return None
+        try:
+            return time.clock_gettime(time.pthread_getcpuclockid(ident))
+        except OSError:
+            return None  # the thread has ended
 
     def _produce_due(self, stream: _Stream, now: int) -> None:
         """Produce every record due by ``now`` (at most about 1000 per call, to keep serving requests).

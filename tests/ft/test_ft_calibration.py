@@ -8,12 +8,17 @@ import numpy as np
 import pytest
 
 from drivers.ft.netft import (
+    FORCE_UNIT_CODES,
+    TORQUE_UNIT_CODES,
     Calibration,
     CalibrationError,
+    force_unit_code,
     force_unit_scale,
     parse_calibration_xml,
+    torque_unit_code,
     torque_unit_scale,
 )
+from drivers.sim.netft_server import calibration_xml
 
 GOOD = """<?xml version="1.0" encoding="utf-8"?>
 <netft>
@@ -150,3 +155,72 @@ def test_invalid_calibration_values_are_refused() -> None:
 def test_si_constructor() -> None:
     cal = Calibration.si(100, 1000)
     np.testing.assert_allclose(cal.counts_to_si, [0.01] * 3 + [0.001] * 3)
+
+
+# --- the unit codes (cfgfu / cfgtu) beside the unit names (scfgfu / scfgtu) ------------------------------
+def test_unit_codes_are_atis_numbering() -> None:
+    assert FORCE_UNIT_CODES == {1: "lbf", 2: "N", 3: "klbf", 4: "kN", 5: "kgf", 6: "gf"}
+    assert TORQUE_UNIT_CODES == {1: "lbf-in", 2: "lbf-ft", 3: "N-m", 4: "N-mm", 5: "kgf-cm", 6: "kN-m"}
+    assert force_unit_code("N") == 2 and force_unit_code("lb") == 1
+    assert torque_unit_code("Nm") == torque_unit_code("N-m") == 3 and torque_unit_code("in-lbf") == 1
+    assert torque_unit_code("N-cm") is None  # a unit rig converts but the box cannot report
+
+
+def test_codes_agreeing_with_the_names_are_accepted() -> None:
+    doc = GOOD.replace("<scfgfu>", "<cfgfu>2</cfgfu><scfgfu>").replace("<scfgtu>", "<cfgtu>4</cfgtu><scfgtu>")
+    assert parse_calibration_xml(doc) == Calibration(1_000_000.0, 1000.0, "N", "N-mm")
+
+
+def test_a_code_alone_gives_the_unit() -> None:
+    lines = [line for line in GOOD.splitlines() if "scfg" not in line]
+    doc = "\n".join(lines).replace("</netft>", "<cfgfu>1</cfgfu><cfgtu>2</cfgtu></netft>")
+    cal = parse_calibration_xml(doc)
+    assert (cal.force_units, cal.torque_units) == ("lbf", "lbf-ft")
+
+
+@pytest.mark.parametrize(
+    "extra, pattern",
+    [
+        ("<cfgfu>1</cfgfu>", r"<cfgfu> 1 means lbf, but <scfgfu> says 'N'"),
+        ("<cfgtu>3</cfgtu>", r"<cfgtu> 3 means N-m, but <scfgtu> says 'N-mm'"),
+        ("<cfgfu>9</cfgfu>", r"<cfgfu> \(force unit code\) must be one of 1 = lbf, .*6 = gf, got '9'"),
+        ("<cfgtu>Nm</cfgtu>", r"<cfgtu> \(torque unit code\) must be one of .* got 'Nm'"),
+    ],
+)
+def test_codes_that_disagree_with_the_names_are_refused(extra: str, pattern: str) -> None:
+    with pytest.raises(CalibrationError, match=pattern):
+        parse_calibration_xml(GOOD.replace("</netft>", f"{extra}</netft>"))
+
+
+def test_neither_name_nor_code_is_named() -> None:
+    doc = "\n".join(line for line in GOOD.splitlines() if "scfgtu" not in line)
+    with pytest.raises(CalibrationError, match=r"no <scfgtu> \(torque unit\) and no <cfgtu>"):
+        parse_calibration_xml(doc)
+
+
+@pytest.mark.parametrize("force, torque", [("N", "Nm"), ("lbf", "lbf-in"), ("kgf", "kgf-cm"), ("kN", "kN-m")])
+def test_the_sim_box_serves_codes_and_names_that_agree(force: str, torque: str) -> None:
+    cal = Calibration(1_000_000.0, 1000.0, force, torque)
+    doc = calibration_xml(cal)
+    for tag in (
+        "prodname",
+        "setcfgsel",
+        "cfgcalsel",
+        "cfgcpf",
+        "cfgcpt",
+        "cfgfu",
+        "cfgtu",
+        "scfgfu",
+        "scfgtu",
+    ):
+        assert f"<{tag}>" in doc, tag
+    assert (
+        f"<cfgfu>{force_unit_code(force)}</cfgfu>" in doc
+        and f"<cfgtu>{torque_unit_code(torque)}</cfgtu>" in doc
+    )
+    assert parse_calibration_xml(doc) == cal  # names and codes checked against each other
+
+
+def test_the_sim_box_refuses_a_unit_the_real_box_cannot_report() -> None:
+    with pytest.raises(ValueError, match=r"a Net F/T reports torque in lbf-in, .*not 'N-cm'"):
+        calibration_xml(Calibration(1.0, 1.0, "N", "N-cm"))

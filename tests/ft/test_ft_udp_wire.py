@@ -5,6 +5,7 @@ from __future__ import annotations
 import http.server
 import logging
 import math
+import socket
 import threading
 import time
 import urllib.error
@@ -22,6 +23,7 @@ from drivers.ft.netft import (
     NetFTConnectionError,
     NetFTStateError,
     RdtCommand,
+    pack_request,
 )
 from drivers.ft.netft_udp import FTSample, NetFTUdpClient, fetch_calibration
 from drivers.sim.netft_server import NetFTFaults, SimFTSensor, SimNetFTServer
@@ -294,6 +296,47 @@ def test_buffered_mode_packs_records_per_datagram() -> None:
         assert srv.packets_sent == 20 and client.stats.lost == 0
         # Records of one datagram share its receive time.
         assert len({s.host_time_ns for s in samples}) <= 20
+
+
+def test_buffered_mode_sleeps_until_the_datagram_is_due() -> None:
+    """Buffered streaming (command 3) must not spin while a datagram fills: the RDT thread's CPU per record
+    in buffered mode is at most that of real-time mode, measured in the same run on the same server (a ratio
+    of CPU times, so a slow or busy machine moves both alike). Before the fix (the loop woke for the first
+    record of a datagram and spun until its last was due) the ratio was 1.8 here, niced on a busy 2-core
+    machine, against 0.3 after it."""
+    n, rate = 1000, 1000.0  # a rate that leaves real-time mode idle most of the time, even on a slow machine
+    with (
+        SimNetFTServer(lambda t: CONSTANT, **quiet(rate_hz=rate, buffer_size=40)) as srv,  # type: ignore[arg-type]
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock,
+    ):
+        if srv.rdt_cpu_s() is None:
+            pytest.skip("no per-thread CPU clock on this platform")
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(0.2)
+
+        def drain() -> None:  # read everything, as a client would
+            while True:
+                try:
+                    sock.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+
+        threading.Thread(target=drain, daemon=True).start()
+        cpu_per_record = {}
+        for command in (RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED):
+            before, cpu0 = srv.records_produced, srv.rdt_cpu_s()
+            sock.sendto(pack_request(command, n), ("127.0.0.1", srv.rdt_port))
+            assert srv.wait_for_records(before + n, timeout=60.0)
+            cpu_per_record[command] = (srv.rdt_cpu_s() - cpu0) / n  # type: ignore[operator]
+        ratio = cpu_per_record[RdtCommand.START_BUFFERED] / cpu_per_record[RdtCommand.START_REALTIME]
+        print(
+            f"RDT thread CPU per record: real-time {cpu_per_record[RdtCommand.START_REALTIME] * 1e6:.1f} us, "
+            f"buffered {cpu_per_record[RdtCommand.START_BUFFERED] * 1e6:.1f} us (ratio {ratio:.2f}); "
+            f"{srv.late_wakeups} late wake-ups"
+        )
+        assert ratio < 1.0, f"buffered mode costs {ratio:.2f}x the CPU per record of real-time mode"
 
 
 def test_garbage_datagrams_are_counted_not_decoded(server: SimNetFTServer) -> None:
