@@ -99,15 +99,16 @@ class Protocol:
 # --- per-step pipeline: settle, wrench window, scan, register, segment ----------------------------
 def settle_and_measure(ctx: EpisodeContext, settle_s: float, window_s: float) -> tuple[Any, np.ndarray]:
     """Wait ``settle_s`` after the motion, then average the wrench over the next ``window_s`` from sample
-    timestamps. Returns the :class:`rig.processing.WrenchWindow` and the wrist pose at the window."""
+    timestamps (``start <= t < end``). Returns the :class:`rig.processing.WrenchWindow` (``underfilled``
+    when it holds fewer samples than the F/T device's configured rate implies) and the wrist pose then."""
     from rig.processing import average_wrench
 
     state = ctx.client.arm_state()
     start = max(state.header.stamp.to_ns(), time.time_ns()) + int(settle_s * 1e9)
-    end = start + int(window_s * 1e9)
+    end = start + round(window_s * 1e9)
     times, wrenches = ctx.client.wrenches.window(start, end)
     ctx.monitor.check()
-    window = average_wrench(times, wrenches, start, window_s)
+    window = average_wrench(times, wrenches, start, window_s, rate_hz=ctx.client.ft_rate_hz)
     return window, ctx.client.pose()
 
 
@@ -127,10 +128,13 @@ def measure_step(
     """One step's measurements, processed into the record the trainer consumes, and handed to the sink.
 
     ``in_contact`` is recorded from the measured wrench: its force norm is at least ``contact_force_n``
-    (None: free space, never in contact)."""
+    (None: free space, never in contact). A wrench window with too few samples adds
+    :data:`rig.messages.STEP_FLAG_WRENCH_UNDERFILLED` to ``flags``."""
     from rig.processing import cloud_to_wrist, segment_tool
 
     window, _ = settle_and_measure(ctx, settle_s, window_s)
+    if window.underfilled:
+        flags = ",".join(f for f in (flags, m.STEP_FLAG_WRENCH_UNDERFILLED) if f)
     scan = ctx.client.scan()
     ctx.monitor.check()
     T_bw = scan.T_base_wrist

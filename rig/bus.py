@@ -23,6 +23,7 @@ losing samples.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import struct
 import threading
@@ -287,13 +288,38 @@ def raw_message(sample: zenoh.Sample) -> RawMessage:
     )
 
 
-def subscribe(session: zenoh.Session, key: str, callback: Callable[[RawMessage], None]) -> zenoh.Subscriber:
+#: Called with (key, reason, receive time ns) for a message :func:`subscribe` refused.
+RefusedCallback = Callable[[str, str, int], None]
+
+
+def _log_refused(key: str, reason: str, recv_ns: int) -> None:
+    logging.getLogger("rig.bus").warning("refused a message on %s: %s", key, reason)
+
+
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    callback: Callable[[RawMessage], None],
+    *,
+    on_refused: RefusedCallback | None = None,
+) -> zenoh.Subscriber:
     """Subscribe to ``key`` (may contain wildcards). ``callback`` runs on a Zenoh thread: keep it short
-    (enqueue, don't do I/O). Exceptions in the callback are printed, never lost silently."""
+    (enqueue, don't do I/O).
+
+    A message the bus layer refuses (its attachment is not a rig envelope) never reaches ``callback``: it
+    goes to ``on_refused(key, reason, recv_ns)`` (the recorder counts them per episode), by default a
+    one-line warning on the ``rig.bus`` logger. Exceptions in the callback itself are printed with their
+    traceback, never lost silently."""
+    refused = on_refused or _log_refused
 
     def handler(sample: zenoh.Sample) -> None:
         try:
-            callback(raw_message(sample))
+            raw = raw_message(sample)
+        except MessageError as err:  # a bad envelope: counted by whoever cares, never a traceback
+            refused(str(sample.key_expr), str(err), time.time_ns())
+            return
+        try:
+            callback(raw)
         except Exception as err:  # a callback must not kill Zenoh's thread; report it
             import traceback
 

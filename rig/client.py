@@ -100,6 +100,8 @@ class RigClient:
         self.ft = _only(cfg, "ft")
         self.scanner = _only(cfg, "scanner")
         self.timeout = command_timeout_s
+        #: The F/T device's configured sample rate (Hz), or None if its config has none.
+        self.ft_rate_hz: float | None = getattr(cfg.devices[self.ft], "rate_hz", None)
         self.wrenches = WrenchBuffer()
         self._state_cond = threading.Condition()
         self._state: m.ArmState | None = None

@@ -44,6 +44,7 @@ from rig.cdr import boolean, decode, encode, f64, i32, message, schema_of, u8, u
 from rig.errors import MessageError
 
 __all__ = [
+    "STEP_FLAG_WRENCH_UNDERFILLED",
     "ArmState",
     "BiasRequest",
     "CommandReply",
@@ -448,6 +449,11 @@ class MountRequest:
     surface: str = "table"
 
 
+#: ``StepRecord.flags`` entry of a step whose wrench window held fewer than 80 % of the samples the F/T
+#: sensor's rate implies (``rig.processing.UNDERFILLED_FRACTION``); the dataset leaves such steps out.
+STEP_FLAG_WRENCH_UNDERFILLED = "wrench_underfilled"
+
+
 @message("rig_msgs/msg/StepRecord", version=1)
 @dataclass(slots=True)
 class StepRecord:
@@ -455,9 +461,11 @@ class StepRecord:
 
     ``wrist_pose`` is p_t (base frame) when the scan was taken; ``action_commanded``/``action_executed`` are
     a_t (translation m then rotation rad, base frame; 6 values for tools, 3 for the chain's end point);
-    ``wrench`` is the mean over ``[window_start, window_end]`` of ``wrench_samples`` raw samples (sensor
-    frame); ``cloud`` is the segmented partial cloud in the wrist frame (metres); the normalized cloud is
-    ``(p - norm_offset) * norm_scale`` (one scale/offset per object, from its nominal scan).
+    ``wrench`` is the mean of the ``wrench_samples`` raw samples whose device time ``t`` lies in the
+    half-open window ``window_start <= t < window_end`` (sensor frame); ``cloud`` is the segmented partial
+    cloud in the wrist frame (metres); the normalized cloud is ``(p - norm_offset) * norm_scale`` (one
+    scale/offset per object, from its nominal scan); ``flags`` holds comma-separated notes, among them
+    :data:`STEP_FLAG_WRENCH_UNDERFILLED`.
     """
 
     header: Header = field(default_factory=Header)

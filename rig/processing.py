@@ -48,6 +48,7 @@ __all__ = [
     "DEFAULT_OCCLUSION_FRACTION",
     "DEFAULT_WRENCH_WINDOW_S",
     "TOOL_UP_WRIST",
+    "UNDERFILLED_FRACTION",
     "Normalization",
     "ProcessedScan",
     "ProcessingError",
@@ -68,6 +69,10 @@ __all__ = [
 
 #: The paper's wrench averaging window (s).
 DEFAULT_WRENCH_WINDOW_S = 0.05
+#: A wrench window holding fewer than this fraction of the samples its length and the sensor's rate imply is
+#: *under-filled*: averaged all the same, but flagged (``StepRecord.flags`` gets
+#: :data:`rig.messages.STEP_FLAG_WRENCH_UNDERFILLED`) so training can leave the step out.
+UNDERFILLED_FRACTION = 0.8
 #: Room left around the nominal shape by :func:`normalization_from_nominal` (m); see there.
 DEFAULT_NORMALIZATION_MARGIN_M = 0.025
 #: The paper's test-time occlusion: the bottom 15 % of the tool's height.
@@ -190,6 +195,8 @@ class WrenchWindow:
         start_ns, end_ns: the half-open window ``[start_ns, end_ns)`` (ns, the samples' clock).
         first_index, last_index: the first and last (inclusive) indices of the averaged samples in the
             arrays given to :func:`average_wrench`; ``count == last_index - first_index + 1``.
+        expected: the samples the sensor's rate implies for the window (``rate_hz * window_s``), or None
+            when the rate was not given.
     """
 
     mean: np.ndarray
@@ -198,6 +205,7 @@ class WrenchWindow:
     end_ns: int
     first_index: int
     last_index: int
+    expected: float | None = None
 
     @property
     def window_s(self) -> float:
@@ -208,6 +216,11 @@ class WrenchWindow:
         """The sample rate the window saw (count / window length)."""
         return self.count / self.window_s
 
+    @property
+    def underfilled(self) -> bool:
+        """Fewer than :data:`UNDERFILLED_FRACTION` of the :attr:`expected` samples (False without a rate)."""
+        return self.expected is not None and self.count < UNDERFILLED_FRACTION * self.expected
+
 
 def average_wrench(
     times_ns: np.ndarray,
@@ -216,6 +229,7 @@ def average_wrench(
     window_s: float = DEFAULT_WRENCH_WINDOW_S,
     *,
     min_samples: int = 10,
+    rate_hz: float | None = None,
 ) -> WrenchWindow:
     """Average the raw F/T samples whose timestamps fall in ``[start_ns, start_ns + window_s)``.
 
@@ -230,6 +244,8 @@ def average_wrench(
         start_ns: window start (ns, same clock), e.g. the time the arm reported it had settled.
         window_s: window length in seconds (the paper's 0.05 s by default).
         min_samples: fewer samples than this in the window is an error (a stalled or slow F/T stream).
+        rate_hz: the sensor's sample rate, if known: the result's ``expected`` is ``rate_hz * window_s``
+            and ``underfilled`` tells whether fewer than :data:`UNDERFILLED_FRACTION` of that arrived.
 
     Raises:
         ProcessingError: bad arrays, or fewer than ``min_samples`` samples in the window; the message gives
@@ -261,6 +277,7 @@ def average_wrench(
         raise ProcessingError(f"start_ns must be an integer number of nanoseconds, got {start_ns!r}")
     window = _positive(window_s, "window_s")
     min_samples = _count(min_samples, "min_samples")
+    expected = None if rate_hz is None else _positive(rate_hz, "rate_hz") * window
     start = int(start_ns)
     end = start + round(window * 1e9)
     if end <= start:
@@ -293,6 +310,7 @@ def average_wrench(
         end_ns=end,
         first_index=i0,
         last_index=i1 - 1,
+        expected=expected,
     )
 
 

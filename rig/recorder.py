@@ -79,7 +79,7 @@ from rig import __version__
 from rig.bus import Keys, RawMessage, subscribe
 from rig.cdr import REGISTRY, encode, schema_of
 from rig.errors import RecordingError
-from rig.messages import StepRecord, TFMessage, TransformStamped, WrenchSample
+from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED, StepRecord, TFMessage, TransformStamped, WrenchSample
 
 # --- on-disk names ------------------------------------------------------------------------------------
 RECORDING_FORMAT = 1
@@ -252,7 +252,10 @@ class EpisodeStats:
     (the stop handshake timed out; see ``tail_missing``), ``out_of_order``, ``unknown_schema``,
     ``schema_changed`` (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``),
     ``rejected_messages`` (derived messages or metadata the writer refused; see ``problems``),
-    ``write_error``. ``max_lag_s`` is the longest a bus message waited between its arrival and its write
+    ``wrench_underfilled`` (steps whose wrench window held too few samples; ``step_flags`` counts the steps
+    per ``StepRecord`` flag), ``refused_messages`` (bus messages the bus layer refused, e.g. a bad envelope;
+    ``refused`` counts them per topic, ``problems`` says why), ``write_error``. ``max_lag_s`` is the longest
+    a bus message waited between its arrival and its write
     (with ``max_backlog``, the queue's peak length): a SIGKILL loses at most about that plus the flush
     interval.
     """
@@ -272,6 +275,8 @@ class EpisodeStats:
     max_lag_s: float = 0.0
     error: str = ""
     problems: list[str] = field(default_factory=list)
+    step_flags: dict[str, int] = field(default_factory=dict)
+    refused: dict[str, int] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -715,7 +720,8 @@ class EpisodeWriter:
         """Encode and write a derived message (a step record, frames, ...).
 
         ``log_time_ns`` defaults to now, ``publish_time_ns`` to the message's ``header.stamp`` (else the log
-        time), ``sequence`` to a per-topic counter 1, 2, ...
+        time), ``sequence`` to a per-topic counter 1, 2, ... A ``StepRecord``'s flags are counted
+        (``stats.step_flags``).
         """
         self.write_encoded(
             topic,
@@ -725,6 +731,22 @@ class EpisodeWriter:
             publish_time_ns=publish_time_ns if publish_time_ns is not None else _stamp_of(msg),
             sequence=sequence,
         )
+        if isinstance(msg, StepRecord):
+            self.note_step_flags(msg.flags)
+
+    def note_step_flags(self, flags: str) -> None:
+        """Count a written step's comma-separated ``StepRecord.flags`` (``stats.step_flags``)."""
+        for f in flags.split(","):
+            if f := f.strip():
+                self.stats.step_flags[f] = self.stats.step_flags.get(f, 0) + 1
+
+    def note_refused(self, key: str, reason: str) -> None:
+        """Count a bus message the bus layer refused (e.g. a bad envelope) on ``key``'s topic."""
+        topic = topic_for_key(key)
+        self.stats.refused[topic] = self.stats.refused.get(topic, 0) + 1
+        if len(self.stats.problems) < 20:
+            self.stats.problems.append(f"refused on {topic}: {reason}")
+        self._flag("refused_messages")
 
     def write_encoded(
         self,
@@ -819,6 +841,8 @@ class EpisodeWriter:
                 self._flag("out_of_order")
         if self.stats.tail_missing:
             self._flag("tail_lost")
+        if self.stats.step_flags.get(STEP_FLAG_WRENCH_UNDERFILLED):
+            self._flag("wrench_underfilled")
 
     def close(self, status: str = STATUS_COMPLETE, reason: str = "") -> EpisodeStats:
         """Write ``episode_end``, the summary and the footer; fsync; close. A second call returns the stats.
@@ -858,6 +882,8 @@ class EpisodeWriter:
             "max_backlog": str(s.max_backlog),
             "max_lag_s": f"{s.max_lag_s:.3f}",
             "problems": json.dumps(s.problems),
+            "step_flags": json.dumps(s.step_flags, sort_keys=True),
+            "refused": json.dumps(s.refused, sort_keys=True),
         }
         try:
             self._writer.add_metadata(META_EPISODE_END, end)
@@ -918,6 +944,13 @@ class _Derived:
     log_ns: int
     pub_ns: int | None
     seq: int | None
+    step_flags: str = ""
+
+
+@dataclass
+class _Refused:
+    key: str
+    reason: str
 
 
 @dataclass
@@ -993,6 +1026,7 @@ class Recorder:
         self._open_index: int | None = None  # the caller's view
         self._last_seen: dict[str, int] = {}
         self._idle_discarded = 0
+        self._idle_refused = 0
         self._live = LiveStats(None, {}, 0, 0, time.monotonic())
         self._seen_cond = threading.Condition()
         self._watchers = 0
@@ -1003,7 +1037,12 @@ class Recorder:
         self._thread.start()
         self._derived_types: dict[str, type] = {}
         try:
-            self._sub = subscribe(session, key_expr or keys.everything, self._queue.put)
+            self._sub = subscribe(
+                session,
+                key_expr or keys.everything,
+                self._queue.put,
+                on_refused=lambda key, reason, _ns: self._queue.put(_Refused(key, reason)),
+            )
         except Exception:
             self._queue.put(_STOP)
             self._thread.join(5)
@@ -1069,7 +1108,8 @@ class Recorder:
         publish_time_ns: int | None = None,
         sequence: int | None = None,
     ) -> None:
-        """Record any derived message on ``topic`` (encoded here, written by the writer thread)."""
+        """Record any derived message on ``topic`` (encoded here, written by the writer thread). A
+        ``StepRecord``'s flags are counted in the episode's ``step_flags``."""
         self._check_episode("add a message")
         known = self._derived_types.setdefault(topic, type(msg))
         if known is not type(msg):
@@ -1079,7 +1119,8 @@ class Recorder:
         payload = encode(msg)
         log = time.time_ns() if log_time_ns is None else int(log_time_ns)
         pub = publish_time_ns if publish_time_ns is not None else _stamp_of(msg)
-        self._queue.put(_Derived(topic, type(msg), payload, log, pub, sequence))
+        flags = msg.flags if isinstance(msg, StepRecord) else ""
+        self._queue.put(_Derived(topic, type(msg), payload, log, pub, sequence, flags))
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """A metadata record in the open episode (e.g. the protocol's normalization)."""
@@ -1256,6 +1297,8 @@ class Recorder:
                     publish_time_ns=item.pub_ns,
                     sequence=item.seq,
                 )
+                if item.step_flags:
+                    w.note_step_flags(item.step_flags)
         except RecordingError as err:
             self._rejected(w, err)
         backlog = self._queue.qsize()
@@ -1285,6 +1328,11 @@ class Recorder:
                     self._rejected(self._writer, err)
         elif isinstance(item, _Close):
             self._pending_close = item
+        elif isinstance(item, _Refused):
+            if self._writer is not None and not self._writer.closed:
+                self._writer.note_refused(item.key, item.reason)
+            else:
+                self._idle_refused += 1
 
     def _tail_seen(self, pending: _Close) -> bool:
         return all(self._last_seen.get(k, 0) >= v for k, v in pending.expected.items())

@@ -36,7 +36,7 @@ from mcap.stream_reader import StreamReader
 
 from rig.cdr import decode, resolve, schema_version_in
 from rig.errors import RecordingError, SchemaVersionError
-from rig.messages import StepRecord
+from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED, StepRecord
 from rig.recorder import (
     EPISODE_RE,
     INTERRUPTED_RE,
@@ -460,6 +460,17 @@ class EpisodeInfo:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     size_bytes: int = 0
     error: str = ""
+    #: Steps per ``StepRecord`` flag (``wrench_underfilled``, ``contact_lost``, ...).
+    step_flags: dict[str, int] = field(default_factory=dict)
+    #: Per topic: messages the stop handshake never saw (counted lost at the end of the episode).
+    tail_missing: dict[str, int] = field(default_factory=dict)
+    #: Per topic: bus messages the bus layer refused (a bad envelope).
+    refused: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def underfilled_steps(self) -> int:
+        """Steps whose wrench window held too few samples (flag ``wrench_underfilled``)."""
+        return self.step_flags.get(STEP_FLAG_WRENCH_UNDERFILLED, 0)
 
     @property
     def duration_s(self) -> float:
@@ -543,6 +554,14 @@ def episode_info(path: str | Path, *, verify: bool = False) -> EpisodeInfo:
         info.status = end.get("status", "")
         info.reason = end.get("reason", "")
         info.flags += [f for f in end.get("flags", "").split(",") if f]
+        for name in ("step_flags", "tail_missing", "refused"):
+            try:
+                counts = json.loads(end.get(name) or "{}")
+            except ValueError as err:
+                info.error = f"episode_end.{name} is not valid JSON: {err}"
+                continue
+            if isinstance(counts, dict):
+                setattr(info, name, {str(k): int(v) for k, v in counts.items()})
     info.flags = sorted(set(info.flags))
     rec = meta.get(META_RECOVERY)
     if rec is not None and not info.reason:
@@ -602,7 +621,15 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
     tail = struct.Struct("<II")
     tallies: dict[str, StreamStats] = {}
     channels = ep.channels  # one pass (for unfinished files this also fills ep.scan)
+    step_flags: dict[str, int] = {}
     for msg in ep.messages():
+        if msg.topic == TOPIC_STEPS and msg.schema_name == "rig_msgs/msg/StepRecord":
+            try:
+                flags = decode(StepRecord, msg.data).flags
+            except Exception:  # a report counts what it can read
+                flags = ""
+            for f in filter(None, (x.strip() for x in flags.split(","))):
+                step_flags[f] = step_flags.get(f, 0) + 1
         st = tallies.get(msg.topic)
         if st is None:
             st = tallies[msg.topic] = StreamStats(msg.topic, "", channels[msg.topic].schema_label)
@@ -617,6 +644,7 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
             if status:
                 st.status_faults += 1
     info.scan = ep.scan
+    info.step_flags = step_flags
     starts = [s.first_log_ns for s in tallies.values()]
     ends = [s.last_log_ns for s in tallies.values()]
     info.start_ns, info.end_ns = (min(starts), max(ends)) if starts else (0, 0)
@@ -726,6 +754,15 @@ def format_info(report: InfoReport) -> str:
                 head += f"; reason: {e.reason}"
             if e.flags:
                 head += f"; flags: {', '.join(e.flags)}"
+            if e.underfilled_steps:
+                head += f"; {e.underfilled_steps} step(s) with an under-filled wrench window"
+            if e.tail_missing:
+                lost = ", ".join(f"{t} {n}" for t, n in sorted(e.tail_missing.items()))
+                head += f"; lost at the stop (never arrived): {lost}"
+            if e.refused:
+                head += (
+                    f"; refused (bad envelope): {', '.join(f'{t} {n}' for t, n in sorted(e.refused.items()))}"
+                )
             lines.append(head)
             if e.error:
                 lines.append(f"    error: {e.error}")
@@ -759,6 +796,24 @@ def format_info(report: InfoReport) -> str:
     gappy = [e for e in eps if "wrench_gaps" in e.flags]
     if gappy:
         lines.append(f"  wrench gaps in: {', '.join(e.path.name for e in gappy)}")
+    thin = [e for e in eps if e.underfilled_steps]
+    if thin:
+        lines.append(
+            f"  under-filled wrench windows: {sum(e.underfilled_steps for e in thin)} step(s) in "
+            f"{', '.join(e.path.name for e in thin)} (training leaves them out)"
+        )
+    tails = [e for e in eps if e.tail_missing]
+    if tails:
+        lines.append(
+            f"  lost at the stop: {sum(sum(e.tail_missing.values()) for e in tails)} message(s) in "
+            f"{', '.join(e.path.name for e in tails)}"
+        )
+    refused = [e for e in eps if e.refused]
+    if refused:
+        lines.append(
+            f"  refused bus messages: {sum(sum(e.refused.values()) for e in refused)} in "
+            f"{', '.join(e.path.name for e in refused)}"
+        )
     return "\n".join(lines)
 
 

@@ -12,6 +12,7 @@ from drivers.sim.geometry import look_at, make_transform, rotation_about_axis, t
 from rig import messages as m
 from rig.errors import RigError
 from rig.processing import (
+    UNDERFILLED_FRACTION,
     Normalization,
     ProcessingError,
     average_wrench,
@@ -55,6 +56,23 @@ def test_average_is_mean_of_samples_in_half_open_window() -> None:
     # the next window starts where this one ended and shares no sample
     nxt = average_wrench(times, wrenches, win.end_ns, 0.02)
     assert nxt.first_index == win.last_index + 1
+
+
+def test_a_window_short_of_its_rate_is_flagged_underfilled() -> None:
+    """Fewer than 80 % of the samples the sensor's rate implies: averaged all the same, but marked."""
+    times = T0 + np.arange(0, 100, dtype=np.int64) * 1_000_000  # 1 kHz
+    w = np.zeros((times.size, 6))
+    full = average_wrench(times, w, T0, 0.05, rate_hz=1000.0)
+    assert (full.count, full.expected, full.underfilled) == (50, pytest.approx(50.0), False)
+    assert not average_wrench(times, w, T0, 0.05).underfilled, "no rate given: nothing to compare with"
+    thin = np.delete(times, np.arange(5, 16))  # 11 of the window's 50 samples lost: 39 = 78 %
+    win = average_wrench(thin, np.zeros((thin.size, 6)), T0, 0.05, rate_hz=1000.0)
+    assert win.count == 39 and win.underfilled
+    edge = np.delete(times, np.arange(5, 15))  # 40 of 50 = exactly 80 %: not under-filled
+    assert not average_wrench(edge, np.zeros((edge.size, 6)), T0, 0.05, rate_hz=1000.0).underfilled
+    assert UNDERFILLED_FRACTION == 0.8
+    with pytest.raises(ProcessingError, match="rate_hz"):
+        average_wrench(times, w, T0, 0.05, rate_hz=0.0)
 
 
 def test_average_matches_brute_force_on_irregular_stamps() -> None:

@@ -685,3 +685,40 @@ def test_a_refused_derived_message_is_reported_not_lost_silently(peers, tmp_path
         stats = rec.end_episode({ft.key: 1})
     assert "rejected_messages" in stats.flags and "cannot also carry" in stats.problems[0]
     assert stats.streams["/ft/wrench"].written == 1
+
+
+def test_a_message_with_a_bad_envelope_is_counted_not_printed(peers, tmp_path: Path, capfd) -> None:
+    """The bus layer refuses an attachment that is not a rig envelope: the recorder counts it in the
+    episode's statistics (and says why) instead of a traceback on stderr."""
+    device, tool, keys = peers
+    key = keys.stream("ft", "wrench")
+    with Recorder(tool, keys, tmp_path) as rec:
+        ft = bus.StreamPublisher(device, key, m.WrenchSample)
+        _matched(ft)
+        rec.start_episode(0)
+        ft.publish(m.WrenchSample())
+        device.put(key, encode(m.WrenchSample()), attachment=b"\x01\x02\x03")  # a foreign publisher
+        device.put(key, encode(m.WrenchSample()), attachment=b"\x01" * 40)
+        ft.publish(m.WrenchSample())
+        assert rec.wait_seen({ft.key: 2}, 5.0)
+        stats = rec.end_episode({ft.key: 2})
+    assert stats.refused == {"/ft/wrench": 2} and "refused_messages" in stats.flags and not stats.ok
+    assert any("attachment of 3 bytes is not a rig envelope" in p for p in stats.problems), stats.problems
+    assert stats.streams["/ft/wrench"].written == 2
+    end = read_episode(tmp_path / episode_filename(0)).meta(META_EPISODE_END)
+    assert end is not None and json.loads(end["refused"]) == {"/ft/wrench": 2}
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_flagged_steps_are_counted_in_the_episode(tmp_path: Path) -> None:
+    path = tmp_path / episode_filename(0)
+    w = EpisodeWriter(path, {})
+    for i, flags in enumerate(
+        ["", f"contact_lost,{m.STEP_FLAG_WRENCH_UNDERFILLED}", m.STEP_FLAG_WRENCH_UNDERFILLED]
+    ):
+        w.write(TOPIC_STEPS, m.StepRecord(step=i, flags=flags))
+    stats = w.close()
+    assert stats.step_flags == {"contact_lost": 1, "wrench_underfilled": 2}
+    assert "wrench_underfilled" in stats.flags
+    end = read_episode(path).meta(META_EPISODE_END)
+    assert end is not None and json.loads(end["step_flags"]) == {"contact_lost": 1, "wrench_underfilled": 2}

@@ -216,6 +216,46 @@ def test_info_on_a_session_folder(rig_config, tmp_path: Path) -> None:
     assert [e.path.name for e in one.episodes] == ["episode_0000.mcap"]
 
 
+def test_info_counts_underfilled_windows_tail_losses_and_refused_messages(tmp_path: Path) -> None:
+    """What the recorder counted at the end of an episode is in `rig info`: steps with an under-filled
+    wrench window, messages the stop handshake never saw, messages with a bad envelope; the under-filled
+    steps are counted in unfinished files too (read from /steps)."""
+    path = tmp_path / episode_filename(0)
+    w = EpisodeWriter(path, {})
+    for seq in range(1, 11):
+        w.write_raw(wrench_raw(seq))
+    for i in range(3):
+        rec = step(i)
+        rec.flags = m.STEP_FLAG_WRENCH_UNDERFILLED if i else ""
+        w.write(TOPIC_STEPS, rec)
+    w.note_refused("rig/test/ft/wrench", "attachment of 3 bytes is not a rig envelope")
+    w.stats.tail_missing["/ft/wrench"] = 4  # what Recorder.end_episode records when the tail never came
+    w.close()
+    e = episode_info(path)
+    assert e.underfilled_steps == 2 and e.step_flags == {"wrench_underfilled": 2}
+    assert e.tail_missing == {"/ft/wrench": 4} and e.refused == {"/ft/wrench": 1}
+    assert {"wrench_underfilled", "tail_lost", "refused_messages"} <= set(e.flags)
+    text = format_info(info(path))
+    for needle in (
+        "2 step(s) with an under-filled wrench window",
+        "lost at the stop (never arrived): /ft/wrench 4",
+        "refused (bad envelope): /ft/wrench 1",
+        "under-filled wrench windows: 2 step(s) in episode_0000.mcap (training leaves them out)",
+        "lost at the stop: 4 message(s) in episode_0000.mcap",
+        "refused bus messages: 1 in episode_0000.mcap",
+    ):
+        assert needle in text, f"{needle!r} not in:\n{text}"
+    unfinished = tmp_path / episode_filename(1)
+    w = EpisodeWriter(unfinished, {})
+    rec = step(0)
+    rec.flags = f"contact_lost,{m.STEP_FLAG_WRENCH_UNDERFILLED}"
+    w.write(TOPIC_STEPS, rec)
+    w.flush()
+    w._file.close()  # no footer: what a SIGKILL leaves
+    e = episode_info(unfinished)
+    assert e.state == UNFINISHED and e.underfilled_steps == 1
+
+
 def test_info_verify_recounts_from_the_messages(tmp_path: Path) -> None:
     path = tmp_path / episode_filename(0)
     w = EpisodeWriter(path, {})

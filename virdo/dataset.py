@@ -32,6 +32,7 @@ import yaml
 from scipy.spatial import cKDTree
 
 from rig.errors import RecordingError
+from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
 CACHE_DIR = ".virdo_cache"
@@ -267,13 +268,25 @@ def build_training_data(
             )
         trajectories: list[list[StepData]] = []
         scale = offset = None
-        for episode_no, ep in enumerate(contact[obj]):
+        underfilled = 0
+        for ep in contact[obj]:
             steps = []
             for rec in iter_steps(ep):
                 scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
-                steps.append(step_from_record(rec, oi, episode_no, len(steps), rng, opts.max_cloud_points))
+                if STEP_FLAG_WRENCH_UNDERFILLED in rec.flags.split(","):
+                    # its wrench is an average of too few samples: leave the step out, and end the
+                    # trajectory there so that no transition spans the gap
+                    underfilled += 1
+                    if steps:
+                        trajectories.append(steps)
+                    steps = []
+                    continue
+                tid = len(trajectories)
+                steps.append(step_from_record(rec, oi, tid, len(steps), rng, opts.max_cloud_points))
             if steps:
                 trajectories.append(steps)
+        if underfilled:
+            say(f"dataset: {obj}: left out {underfilled} step(s) flagged {STEP_FLAG_WRENCH_UNDERFILLED}")
         if not trajectories:
             raise RecordingError(f"{root}: object {obj!r}: its episodes hold no steps")
         if obj in nominal:

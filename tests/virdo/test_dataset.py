@@ -16,7 +16,16 @@ from virdo.dataset import DatasetOptions, build_training_data
 OPTS = DatasetOptions(n_off_near=500, n_off_uniform=200, max_cloud_points=200)
 
 
-def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: bool = True) -> Path:
+def make_recordings(
+    root: Path,
+    *,
+    episodes: int = 4,
+    steps: int = 3,
+    nominal: bool = True,
+    flags: dict[tuple[int, int], str] | None = None,
+) -> Path:
+    """Sessions of spatula_1 (a nominal scan unless ``nominal`` is false, then ``episodes`` x ``steps``);
+    ``flags`` sets ``StepRecord.flags`` of (episode, step)."""
     rng = np.random.default_rng(0)
     cfg = minimal_raw_config("test")
     cfg["objects"] = {"spatula_1": {"kind": "spatula", "split": "train"}}
@@ -56,6 +65,7 @@ def make_recordings(root: Path, *, episodes: int = 4, steps: int = 3, nominal: b
                 norm_scale=scale,
                 norm_offset=offset,
                 in_contact=True,
+                flags=(flags or {}).get((e, s), ""),
             )
             w.write(TOPIC_STEPS, rec)
         w.close()
@@ -80,6 +90,31 @@ def test_recordings_become_training_data(tmp_path: Path) -> None:
     assert norms["spatula_1"]["scale"] == pytest.approx(1 / 0.13)
     again, _ = build_training_data(root, OPTS, say=lambda *_: None)  # from the cache
     np.testing.assert_array_equal(again.objects[0].off_points, obj.off_points)
+
+
+def test_steps_with_an_underfilled_wrench_window_are_left_out(tmp_path: Path) -> None:
+    """A flagged step is not trained on, and its trajectory ends there (no transition spans the gap)."""
+    flagged = {
+        (1, 1): f"contact_lost,{m.STEP_FLAG_WRENCH_UNDERFILLED}",
+        (2, 0): m.STEP_FLAG_WRENCH_UNDERFILLED,
+    }
+    root = make_recordings(tmp_path / "rec", episodes=3, steps=4, flags=flagged)
+    said: list[str] = []
+    data, _ = build_training_data(root, OPTS, say=said.append, use_cache=False)
+    trajectories = data.train_trajectories + data.test_trajectories
+    # episode 0: 4 steps; episode 1: steps 0 and 2..3 (step 1 left out); episode 2: steps 1..3
+    lengths = sorted(len(t.steps) for t in trajectories)
+    assert lengths == [1, 2, 3, 4], lengths
+    assert sum(lengths) == 12 - 2
+    wrenches = sorted(tuple(s.wrench[2] for s in t.steps) for t in trajectories)
+    assert wrenches == [(1.0,), (1.0, 2.0, 3.0, 4.0), (2.0, 3.0, 4.0), (3.0, 4.0)]
+    assert len({t.trajectory for t in trajectories}) == len(trajectories), "trajectory ids stay unique"
+    assert any("left out 2 step(s) flagged wrench_underfilled" in line for line in said), said
+    other = make_recordings(tmp_path / "other", episodes=3, steps=4, flags={(1, 1): "contact_lost"})
+    data, _ = build_training_data(other, OPTS, say=lambda *_: None, use_cache=False)
+    assert sum(len(t.steps) for t in data.train_trajectories + data.test_trajectories) == 12, (
+        "other flags keep the step"
+    )
 
 
 def test_empty_folder(tmp_path: Path) -> None:
