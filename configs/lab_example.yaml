@@ -1,5 +1,9 @@
 # The paper's rig (VIRDO++, CoRL 2022): Franka Emika Panda, ATI Gamma F/T sensor on a Net F/T box, Photoneo
-# PhoXi 3D L. Copy to configs/lab.yaml, fill in your IPs and serial numbers, check it with
+# PhoXi 3D L. Copy to configs/lab.yaml and fill in your IPs and serial numbers. The bus is secured: mutual
+# TLS between the rig's hosts and access control on the arm's commands. Make the certificates once with
+#     rig bus certs --out configs/certs --host rt-pc:192.168.10.2 --host camera-pc:192.168.10.3 --host ws:192.168.10.4
+# (copy certs/ca.pem to every host, certs/<host>.pem and .key to that host only; see docs/lab_network.md),
+# check the config with
 #     rig config check configs/lab.yaml
 # and start the device nodes on each host with
 #     rig up --rig configs/lab.yaml --host <host name>
@@ -28,34 +32,39 @@ zenoh:
   shared_memory: true
   # Size of that shared-memory pool, MiB (a full-resolution cloud is 38 MB; allocated on first use).
   shm_pool_mib: 256
-  # Mutual TLS between the rig's hosts. Make the files with
-  #     rig bus certs --out certs --host rt-pc:192.168.10.2 --host camera-pc:192.168.10.3 --host ws:192.168.10.4
-  # then uncomment. With tls set, endpoints must use tls/... instead of tcp/... .
-  # tls:
-  #   root_ca: certs/ca.pem            # the rig's own certificate authority
-  #   # certificate / private_key: leave out to use certs/<host>.pem and certs/<host>.key of the host rig
-  #   # runs as (rig up --host NAME, or RIG_HOST=NAME for rig collect/devices), so one file serves all hosts
-  #   certificate: certs/rt-pc.pem
-  #   private_key: certs/rt-pc.key
+  # Mutual TLS between the rig's hosts (made by `rig bus certs`, see the top of this file): a computer without
+  # a certificate from the rig's CA cannot join the bus. With tls set, endpoints use tls/... (plain tcp/ is
+  # switched off). A config that listens on a network address without TLS is refused by `rig config check`
+  # and `rig up` unless it says `insecure: true` (only on a network you trust: then anyone on it can command
+  # the arm).
+  tls:
+    # The rig's own certificate authority (relative to this file).
+    root_ca: certs/ca.pem
+    # certificate / private_key: left out, each host uses certs/<host>.pem and certs/<host>.key of the host
+    # rig runs as (rig up --host NAME, or RIG_HOST=NAME for rig collect/devices), so one file serves all.
+  # true: accept endpoints on the network without TLS (refused otherwise). Leave false with tls set.
+  insecure: false
   # Access control (needs tls): only these hosts (certificate common names) may send commands to the arm
   # (rig/<rig>/arm/move, stop, ...). Every host of the rig may still read every stream.
-  # access_control:
-  #   enabled: true
-  #   command_hosts: [rt-pc, ws]        # the arm's own host must be listed too
+  access_control:
+    # Enforce the rules below (every host runs them; the arm's host is the one that must).
+    enabled: true
+    # Hosts allowed to command the arm; the arm's own host must be listed too.
+    command_hosts: [rt-pc, ws]
 
 # Computers of the rig and the endpoints their processes listen on. Every process connects to all of them.
 hosts:
   # The real-time PC wired to the Panda's controller: runs the arm and F/T nodes.
   rt-pc:
-    listen: ["tcp/192.168.10.2:7447"]  # this host's address on the rig network, Zenoh port 7447
+    listen: ["tls/192.168.10.2:7447"]  # this host's address on the rig network, Zenoh port 7447
     # Common name in this host's TLS certificate (default: the host name).
     certificate_name: rt-pc
   # The PC with the PhoXi on its GigE port: runs the scanner node.
   camera-pc:
-    listen: ["tcp/192.168.10.3:7447"]  # its address and Zenoh port
+    listen: ["tls/192.168.10.3:7447"]  # its address and Zenoh port
   # The workstation that runs `rig collect` (recorder and protocol runner).
   ws:
-    listen: ["tcp/192.168.10.4:7447"]  # its address and Zenoh port
+    listen: ["tls/192.168.10.4:7447"]  # its address and Zenoh port
 
 devices:
   # The arm. Device names (arm, ft, scanner) become the second part of Zenoh keys.

@@ -18,6 +18,7 @@ Use :func:`load_config` (a path or None for the default) and :func:`default_conf
 from __future__ import annotations
 
 import difflib
+import ipaddress
 import os
 import re
 from pathlib import Path
@@ -112,8 +113,10 @@ class TlsConfig(_Model):
 
     @field_validator("root_ca", "certificate", "private_key")
     @classmethod
-    def _exists(cls, v: Path | None, info: ValidationInfo) -> Path | None:
-        return None if v is None else _existing_file(v, info)
+    def _resolve(cls, v: Path | None, info: ValidationInfo) -> Path | None:
+        # relative to the config file; that the files exist is checked by RigConfig, which knows the hosts
+        # and can say how to make the certificates
+        return None if v is None else _resolved_path(v, info)
 
     @model_validator(mode="after")
     def _both_or_neither(self) -> TlsConfig:
@@ -143,6 +146,9 @@ class ZenohConfig(_Model):
     shm_pool_mib: int = Field(256, ge=16, le=4096)
     tls: TlsConfig | None = None
     access_control: AccessControlConfig | None = None
+    #: Accept listening on a network address (not loopback) without TLS. Off: such a config is refused,
+    #: since any computer on that network could join the bus and command the arm (docs/lab_network.md).
+    insecure: bool = False
 
     @model_validator(mode="after")
     def _acl_needs_tls(self) -> ZenohConfig:
@@ -150,6 +156,8 @@ class ZenohConfig(_Model):
             raise ValueError(
                 "access_control identifies hosts by their TLS certificate: configure zenoh.tls too"
             )
+        if self.insecure and self.tls is not None:
+            raise ValueError("insecure: true is for a network without TLS; remove it (zenoh.tls is set)")
         return self
 
 
@@ -350,6 +358,56 @@ class RigConfig(_Model):
         return out
 
     @model_validator(mode="after")
+    def _secure_network(self) -> RigConfig:
+        """A listen endpoint on the network needs TLS (or ``zenoh.insecure``); TLS needs tls/ endpoints and
+        its files. Every error says how to make the certificates."""
+        z = self.zenoh
+        if z.tls is not None:
+            for field_name in ("root_ca", "certificate", "private_key"):
+                path = getattr(z.tls, field_name)
+                if path is not None and not path.is_file():
+                    raise _FieldError(
+                        ("zenoh", "tls", field_name),
+                        f"file {str(path)!r} does not exist. {self._certs_hint(path.parent)}",
+                    )
+        for name, host in self.hosts.items():
+            for i, ep in enumerate(host.listen):
+                proto = ep.partition("/")[0]
+                loc = ("hosts", name, "listen", i)
+                if z.tls is None and proto in ("tls", "quic"):
+                    raise _FieldError(
+                        loc, f"{ep} needs certificates, and zenoh.tls is not set. {self._certs_hint()}"
+                    )
+                if z.tls is not None and proto != "tls":
+                    raise _FieldError(
+                        loc,
+                        f"{ep}: with zenoh.tls every endpoint is tls/<address>:<port> (plain {proto} is "
+                        f"switched off), e.g. {_as_tls(ep)}",
+                    )
+                if z.tls is None and not z.insecure and not endpoint_is_loopback(ep):
+                    raise _FieldError(
+                        loc,
+                        f"{ep} listens on the network without TLS, so any computer there could join the "
+                        f"bus and command the arm. {self._certs_hint()} On a network you trust, set "
+                        "zenoh.insecure: true instead.",
+                    )
+        return self
+
+    def _certs_hint(self, out: Path | None = None) -> str:
+        """How to make this rig's certificates: ``rig bus certs`` with every host and its addresses."""
+        hosts = []
+        for name, host in self.hosts.items():
+            addrs = sorted({a for ep in host.listen if (a := endpoint_address(ep)) is not None})
+            hosts.append(f"--host {host.certificate_name or name}" + (f":{','.join(addrs)}" if addrs else ""))
+        where = _display_path(out) if out is not None else "certs"
+        setup = (
+            ""
+            if out is not None
+            else f", then set zenoh.tls.root_ca: {where}/ca.pem and use tls/ endpoints (docs/lab_network.md)"
+        )
+        return f"Make the certificates with `rig bus certs --out {where} {' '.join(hosts)}`{setup}."
+
+    @model_validator(mode="after")
     def _references(self) -> RigConfig:
         for name, dev in self.devices.items():
             if dev.host not in self.hosts:
@@ -430,12 +488,54 @@ class _FieldError(ValueError):
         return cls(prefix + tuple(first["loc"]), _describe(first, err))
 
 
-def _existing_file(v: Path, info: ValidationInfo) -> Path:
+def _resolved_path(v: Path, info: ValidationInfo) -> Path:
     base = (info.context or {}).get("base_dir")
-    path = v if v.is_absolute() or base is None else Path(base) / v
+    return v if v.is_absolute() or base is None else Path(base) / v
+
+
+def _existing_file(v: Path, info: ValidationInfo) -> Path:
+    path = _resolved_path(v, info)
     if not path.is_file():
         raise ValueError(f"file {str(path)!r} does not exist")
     return path
+
+
+def _display_path(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
+
+
+def endpoint_address(endpoint: str) -> str | None:
+    """The host part of a Zenoh endpoint (``tcp/192.168.10.2:7447`` -> ``192.168.10.2``, brackets of an
+    IPv6 address removed), or None for one without an address (``unixsock-stream/...``)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto == "unixsock-stream" or not rest:
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
+def endpoint_is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint is reachable from this computer only: a loopback address, ``localhost``
+    or a Unix socket. ``0.0.0.0``/``[::]`` (every interface) and host names are not."""
+    if endpoint.partition("/")[0] == "unixsock-stream":
+        return True
+    host = endpoint_address(endpoint)
+    if host is None:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _as_tls(endpoint: str) -> str:
+    return "tls/" + endpoint.partition("/")[2]
 
 
 def _describe(e: dict, err: ValidationError | None = None) -> str:
@@ -586,6 +686,8 @@ def describe(cfg: RigConfig) -> str:
         f"max torque {cfg.safety.max_torque_nm} N*m, max speed {cfg.safety.max_speed_m_s} m/s"
     )
     security = "mutual TLS" if cfg.zenoh.tls else "no TLS"
+    if cfg.zenoh.insecure:
+        security += " (zenoh.insecure: the network is trusted)"
     if cfg.zenoh.access_control and cfg.zenoh.access_control.enabled:
         security += f", arm commands only from {', '.join(cfg.zenoh.access_control.command_hosts)}"
     lines.append(

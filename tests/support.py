@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
 import socket
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,6 +32,25 @@ def minimal_raw_config(name: str = "test") -> dict:
             "max_angular_speed_rad_s": 1.0,
         },
     }
+
+
+def lab_example_with_certs(tmp: Path) -> Path:
+    """``configs/lab_example.yaml`` copied into ``tmp`` with the certificates it names made next to it
+    (``rig bus certs`` for its three hosts, each also valid for 127.0.0.1 so tests can listen there)."""
+    from rig.config import repo_configs_dir
+    from rig.tls import make_lab_certificates
+
+    path = tmp / "lab.yaml"
+    shutil.copy(repo_configs_dir() / "lab_example.yaml", path)
+    make_lab_certificates(
+        tmp / "certs",
+        {
+            "rt-pc": ["192.168.10.2", "127.0.0.1"],
+            "camera-pc": ["192.168.10.3", "127.0.0.1"],
+            "ws": ["192.168.10.4", "127.0.0.1"],
+        },
+    )
+    return path
 
 
 def frozen_tiny_model(**overrides: int) -> Any:

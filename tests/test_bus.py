@@ -47,6 +47,7 @@ def test_multi_host_connects_to_the_other_hosts() -> None:
         "camera-pc": {"listen": ["tcp/10.1.0.3:7447"]},
         "ws": {"listen": ["tcp/10.1.0.4:7447"]},
     }
+    raw["zenoh"] = {"insecure": True}  # plain TCP on a network: refused unless the config says so
     cfg = parse_config(raw)
     conf = bus.session_config(cfg, "camera-pc")
     assert conf["listen"]["endpoints"] == ["tcp/10.1.0.3:7447"]

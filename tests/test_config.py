@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
-from rig.config import default_config_path, load_config, parse_config, repo_configs_dir
+from rig.config import default_config_path, describe, load_config, parse_config, repo_configs_dir
 from rig.errors import ConfigError
-from tests.support import minimal_raw_config
+from tests.support import lab_example_with_certs, minimal_raw_config
 
 
 def write(tmp_path: Path, raw: dict, name: str = "rig.yaml") -> Path:
@@ -20,10 +20,87 @@ def write(tmp_path: Path, raw: dict, name: str = "rig.yaml") -> Path:
 
 
 @pytest.mark.parametrize("name", ["sim.yaml", "lab_example.yaml"])
-def test_shipped_configs_validate(name: str) -> None:
-    cfg = load_config(repo_configs_dir() / name)
+def test_shipped_configs_validate(name: str, tmp_path: Path) -> None:
+    path = lab_example_with_certs(tmp_path) if name == "lab_example.yaml" else repo_configs_dir() / name
+    cfg = load_config(path)
     assert cfg.safety.max_force_n > 0
     assert set(cfg.devices) == {"arm", "ft", "scanner"}
+
+
+def test_lab_example_is_secure_by_default(tmp_path: Path) -> None:
+    """Mutual TLS and access control on the arm's commands; without its certificates the shipped file is
+    refused with the `rig bus certs` command that makes them."""
+    with pytest.raises(ConfigError) as err:
+        load_config(repo_configs_dir() / "lab_example.yaml")
+    assert "zenoh.tls.root_ca" in str(err.value) and "does not exist" in str(err.value)
+    assert (
+        "rig bus certs --out configs/certs --host rt-pc:192.168.10.2 --host camera-pc:192.168.10.3 "
+        "--host ws:192.168.10.4`" in str(err.value)
+    )
+    cfg = load_config(lab_example_with_certs(tmp_path))
+    assert cfg.zenoh.tls is not None and not cfg.zenoh.insecure
+    assert cfg.zenoh.access_control is not None and cfg.zenoh.access_control.enabled
+    assert set(cfg.zenoh.access_control.command_hosts) == {"rt-pc", "ws"}
+    assert all(ep.startswith("tls/") for h in cfg.hosts.values() for ep in h.listen)
+
+
+@pytest.mark.parametrize(
+    "endpoint, loopback",
+    [
+        ("tcp/127.0.0.1:7447", True),
+        ("tcp/127.3.2.1:7447", True),
+        ("tcp/localhost:7447", True),
+        ("tcp/[::1]:7447", True),
+        ("unixsock-stream//tmp/rig.sock", True),
+        ("tcp/192.168.10.2:7447", False),
+        ("tcp/0.0.0.0:7447", False),
+        ("tcp/[::]:7447", False),
+        ("udp/10.0.0.5:7447", False),
+        ("tcp/rt-pc.lab:7447", False),
+        ("tcp/192.168.10.2:7447#iface=eth0", False),
+    ],
+)
+def test_network_endpoints_without_tls_are_refused(tmp_path: Path, endpoint: str, loopback: bool) -> None:
+    raw = minimal_raw_config()
+    raw["hosts"] = {"rt-pc": {"listen": [endpoint]}, "ws": {"listen": ["tcp/127.0.0.1:7448"]}}
+    if loopback:
+        load_config(write(tmp_path, raw))
+        return
+    msg = check_error(
+        tmp_path,
+        raw,
+        "hosts.rt-pc.listen[0]",
+        "listens on the network without TLS",
+        "any computer there could join the bus and command the arm",
+        "rig bus certs --out certs --host rt-pc:",
+        "--host ws:127.0.0.1",
+        "zenoh.insecure: true",
+    )
+    assert "docs/lab_network.md" in msg
+    raw["zenoh"] = {"insecure": True}
+    cfg = load_config(write(tmp_path, raw))  # the operator said the network is trusted
+    assert "zenoh.insecure" in describe(cfg)
+
+
+def test_tls_needs_tls_endpoints_and_tls_endpoints_need_tls(tmp_path: Path) -> None:
+    path = lab_example_with_certs(tmp_path)
+    raw = yaml.safe_load(path.read_text())
+    raw["hosts"]["ws"]["listen"] = ["tcp/127.0.0.1:7447"]
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(
+        ConfigError, match=r"hosts\.ws\.listen\[0\]: tcp/127\.0\.0\.1:7447: with zenoh\.tls every"
+    ):
+        load_config(path)
+    raw = minimal_raw_config()
+    raw["hosts"]["local"]["listen"] = ["tls/127.0.0.1:7447"]
+    check_error(
+        tmp_path, raw, "hosts.local.listen[0]: tls/127.0.0.1:7447 needs certificates", "rig bus certs"
+    )
+    raw = yaml.safe_load((repo_configs_dir() / "lab_example.yaml").read_text())
+    raw["zenoh"]["insecure"] = True
+    (tmp_path / "both.yaml").write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="insecure: true is for a network without TLS"):
+        load_config(tmp_path / "both.yaml")
 
 
 def test_default_is_the_sim_rig(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -35,8 +112,8 @@ def test_default_is_the_sim_rig(monkeypatch: pytest.MonkeyPatch) -> None:
     assert all(ep.startswith("tcp/127.0.0.1:") for ep in cfg.hosts["local"].listen)
 
 
-def test_lab_example_describes_the_paper_rig() -> None:
-    cfg = load_config(repo_configs_dir() / "lab_example.yaml")
+def test_lab_example_describes_the_paper_rig(tmp_path: Path) -> None:
+    cfg = load_config(lab_example_with_certs(tmp_path))
     assert cfg.devices["arm"].backend == "panda"
     assert cfg.devices["ft"].backend == "netft_udp" and cfg.devices["ft"].rdt_port == 49152
     assert cfg.devices["scanner"].backend == "gentl"
@@ -129,7 +206,9 @@ def test_missing_tls_file(tmp_path: Path) -> None:
     raw = minimal_raw_config()
     (tmp_path / "ca.pem").write_text("x")
     raw["zenoh"] = {"tls": {"root_ca": "ca.pem", "certificate": "host.pem", "private_key": "host.key"}}
-    check_error(tmp_path, raw, "zenoh.tls.certificate", "does not exist")
+    check_error(
+        tmp_path, raw, "zenoh.tls.certificate", "does not exist", "Make the certificates with `rig bus certs"
+    )
 
 
 def test_referenced_file_relative_to_the_config(tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ from drivers.sim.world import touch_pose
 from rig import bus
 from rig import messages as m
 from rig.config import load_config, repo_configs_dir
-from tests.support import free_port
+from tests.support import free_port, lab_example_with_certs
 
 
 @pytest.fixture
@@ -179,8 +179,8 @@ def test_unknown_host_and_missing_producer_are_clear(tmp_path: Path, monkeypatch
     with pytest.raises(DeviceError, match="host 'rt-pc' is not in"):
         DeviceHost(cfg, "rt-pc")
     monkeypatch.delenv("GENICAM_GENTL64_PATH", raising=False)
-    lab = load_config(repo_configs_dir() / "lab_example.yaml")
-    host = DeviceHost(lab, "camera-pc", listen=[f"tcp/127.0.0.1:{free_port()}"])
+    lab = load_config(lab_example_with_certs(tmp_path))
+    host = DeviceHost(lab, "camera-pc", listen=[f"tls/127.0.0.1:{free_port()}"])
     with pytest.raises(DeviceError, match=r"no GenTL producer.*GENICAM_GENTL64_PATH"):
         host.start()
     assert host.session is None, "a failed start closes what it opened"
