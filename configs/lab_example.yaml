@@ -159,7 +159,17 @@ safety:
   # Speed limits of any commanded motion (m/s, rad/s); moves asking for more are refused.
   max_speed_m_s: 0.1
   max_angular_speed_rad_s: 0.5
-  # How far to retract upward (m) after a violation.
+  # Longest translation of one move (m), checked by the arm node: a longer move is refused (nothing moves).
+  # The protocols' longest single move is about 0.3 m (bike_chain's test positions).
+  max_step_m: 0.35
+  # Largest tilt of the tool axis (rad) from its orientation when the arm node started; the nominal scan's
+  # steepest views tilt 1.2 rad, spatula_table's about 1.2 at most.
+  max_tilt_rad: 1.4
+  # How far to retract upward (m) after a violation (at most max_step_m).
   retract_m: 0.05
-  # After a violation: continue with the next episode, or exit.
+  # After a violation: continue with the next episode, or exit. A retract that is refused or fails always
+  # stops the run.
   on_violation: exit
+  # After a violation that left the arm in error (a reflex): recover it automatically and retract (true),
+  # or stop the run with the arm where it is so an operator can look first (false, the default on real arms).
+  auto_recover: false

@@ -65,5 +65,12 @@ safety:
   max_torque_nm: 10.0
   max_speed_m_s: 0.25
   max_angular_speed_rad_s: 1.0
+  # One move travels at most this far (m); the protocols' longest single move is about 0.3 m.
+  max_step_m: 0.4
+  # The tool axis tilts at most this far (rad) from its orientation when the arm node started (pointing
+  # down); the nominal scan's steepest views tilt 1.2 rad.
+  max_tilt_rad: 1.4
   retract_m: 0.05
   on_violation: continue
+  # The sim arm recovers from a reflex by itself before the retract (a real arm's default is off).
+  auto_recover: true

@@ -8,8 +8,10 @@ context manager.
 
 A node is shared by all backends of a kind: it declares its streams and command queryables (with their
 schemas) *before* connecting the backend, so the recorder and the tests see what it will publish without
-hardware; it publishes with timestamps and sequence numbers, serves commands, and announces itself with a
-liveliness token last, once it is really serving. Closing a node drops the token first, then stops its
+hardware; it publishes with timestamps and sequence numbers, serves commands and the stop handshake
+(``rig/<rig>/<device>/sequences``: the last sequence number of each of its streams, so a recorder can wait
+for every message published before the stop), and announces itself with a liveliness token last, once it
+is really serving. Closing a node drops the token first, then stops its
 threads, then closes the backend (for an arm: stops the motion).
 """
 
@@ -124,12 +126,17 @@ class DeviceNode:
         if self._state != "declared":
             raise DeviceError(f"node {self.device} is {self._state}; a node starts once")
         self.backend.connect()
+        self._connected()
         handlers = self._handlers()
         for name, req_type in self.COMMANDS.items():
             self._queryables.append(
                 bus.serve_command(
                     self.session, self.keys.command(self.device, name), req_type, handlers[name]
                 )
+            )
+        if self.publishers:  # the stop handshake: what each stream has published so far
+            self._queryables.append(
+                bus.serve_sequences(self.session, self.keys, self.device, self.publishers.values())
             )
         if type(self)._run is not DeviceNode._run:
             self._thread = threading.Thread(target=self._loop, name=f"node-{self.device}", daemon=True)
@@ -149,6 +156,10 @@ class DeviceNode:
 
     def _run(self) -> None:
         """The node's loop (publishing streams). Return when :attr:`stopping` is set."""
+
+    def _connected(self) -> None:
+        """Called once the backend is connected, before any command is served (e.g. to read a start
+        state)."""
 
     def _handlers(self) -> dict[str, Any]:
         return {}

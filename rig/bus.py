@@ -5,6 +5,7 @@ Keys (``<rig>`` is ``rig.name`` from the config)::
     rig/<rig>/<device>/<stream>     data streams, e.g. rig/sim/ft/wrench, rig/sim/arm/state
     rig/<rig>/<device>/<command>    command queryables, e.g. rig/sim/arm/move, rig/sim/ft/bias
     rig/<rig>/alive/<device>        liveliness tokens, one per running device node
+    rig/<rig>/<device>/sequences    every node: its streams' last sequence numbers (the stop handshake)
 
 Sessions are peers with multicast and gossip scouting off: a process finds the others only through the
 endpoints the config lists. A device host (``rig up --host NAME``) listens on its host's endpoints and
@@ -38,9 +39,18 @@ import zenoh
 from rig.cdr import decode, encode, schema_of
 from rig.config import RigConfig
 from rig.errors import BusError, BusTimeoutError, MessageError
-from rig.messages import REPLY_CODES, CommandReply
+from rig.messages import (
+    REPLY_CODES,
+    CommandReply,
+    SequencesRequest,
+    StreamSequence,
+    StreamSequences,
+    Time,
+)
 
 ENVELOPE = struct.Struct("<QQ")
+#: Every device node serves ``rig/<rig>/<device>/sequences``: its streams' last sequence numbers.
+SEQUENCES_COMMAND = "sequences"
 _LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
 
@@ -250,6 +260,12 @@ class StreamPublisher:
             raise MessageError(f"{self.key} publishes {self.msg_type.__name__}, got {type(msg).__name__}")
         return self.publish_bytes(encode(msg), device_time_ns)
 
+    @property
+    def last_sequence(self) -> int:
+        """The sequence number of the last message this publisher has handed to Zenoh (0: none yet)."""
+        with self._lock:
+            return self.sequence
+
     def publish_bytes(self, payload: bytes, device_time_ns: int | None = None) -> int:
         """Publish already-encoded CDR bytes of this stream's type; returns the sequence number."""
         if self._closed:
@@ -362,6 +378,59 @@ def serve_command(
         query.drop()  # finalize now: a frame kept alive by a traceback must not stall the caller
 
     return session.declare_queryable(key, on_query)
+
+
+def serve_sequences(
+    session: zenoh.Session, keys: Keys, device: str, publishers: Iterable[StreamPublisher]
+) -> zenoh.Queryable:
+    """Serve the stop handshake of one device node: ``rig/<rig>/<device>/sequences`` answers a
+    :class:`SequencesRequest` with every publisher's key and last sequence number."""
+    key = keys.command(device, SEQUENCES_COMMAND)
+    pubs = list(publishers)
+    encoding = _encoding_for(StreamSequences)
+
+    def on_query(query: zenoh.Query) -> None:
+        request_id = 0
+        if query.payload is not None:
+            try:
+                request_id = decode(SequencesRequest, query.payload.to_bytes()).request_id
+            except MessageError:
+                request_id = 0
+        now = time.time_ns()
+        answer = StreamSequences(
+            request_id,
+            Time.from_ns(now),
+            [StreamSequence(p.key, p.last_sequence) for p in pubs],
+        )
+        query.reply(key, encode(answer), encoding=encoding)
+        query.drop()
+
+    return session.declare_queryable(key, on_query)
+
+
+def last_sequences(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, int]:
+    """The stop handshake's first half: ask every device node of the rig (one wildcard query) for the last
+    sequence number each of its streams published. Returns ``{bus key: sequence}``; a node that does not
+    answer within ``timeout_s`` (gone, or a device host of an older rig) is simply absent."""
+    request = SequencesRequest(next_request_id())
+    out: dict[str, int] = {}
+    replies = session.get(
+        keys.command("*", SEQUENCES_COMMAND),
+        payload=encode(request),
+        encoding=_encoding_for(SequencesRequest),
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+    )
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            answer = decode(StreamSequences, r.ok.payload.to_bytes())
+        except MessageError:
+            continue
+        for st in answer.streams:
+            out[st.key] = max(out.get(st.key, 0), int(st.sequence))
+    return out
 
 
 _request_ids = iter(range(1, 2**32))

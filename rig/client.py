@@ -4,7 +4,8 @@
 and wraps the device commands (move, stop, bias, trigger, and on the sim rig mount). :class:`SafetyMonitor`
 runs beside it, always on: it watches every wrench sample and arm state against the rig's safety limits
 and, on a violation, stops the motion, retracts upward and records why; the protocol learns of it through
-:meth:`SafetyMonitor.check` (raises :class:`~rig.errors.SafetyError`).
+:meth:`SafetyMonitor.check` (raises :class:`~rig.errors.SafetyError`, or
+:class:`~rig.errors.RetractFailedError` when the arm could not be made safe and the run must stop).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import zenoh
 from rig import bus
 from rig import messages as m
 from rig.config import RigConfig
-from rig.errors import BusTimeoutError, DeviceError, DeviceTimeoutError, SafetyError
+from rig.errors import BusTimeoutError, DeviceError, DeviceTimeoutError, RetractFailedError, SafetyError
 
 
 @dataclass(frozen=True)
@@ -239,14 +240,24 @@ def _only(cfg: RigConfig, kind: str) -> str:
 class SafetyMonitor:
     """Always-on limits: force/torque norms from every F/T sample, the workspace box from every arm state.
 
-    On the first violation it stops the arm, retracts upward by ``safety.retract_m`` and keeps the reason;
-    :meth:`check` raises :class:`SafetyError` with it until :meth:`clear` (the next episode).
+    On the first violation it stops the arm and retracts it upward by ``safety.retract_m`` (on its own
+    thread, so the stream callbacks never block), and keeps the reason: :meth:`check` raises
+    :class:`SafetyError` with it until :meth:`clear` (the next episode). Every step of that is checked:
+    a stop that is refused, an arm left in error (a reflex) while ``safety.auto_recover`` is off (the
+    default on real arms: nothing is moved, an operator must look), a recovery that fails, a retract that
+    is refused or fails, any exception on that thread, or a retract that does not finish within
+    ``retract_timeout_s``: then :meth:`check` raises :class:`RetractFailedError` (the run must stop) with
+    the violation and what went wrong.
     """
 
-    def __init__(self, client: RigClient) -> None:
+    def __init__(self, client: RigClient, *, retract_timeout_s: float = 60.0) -> None:
         self.client = client
         self.limits = client.cfg.safety
+        self.auto_recover = client.cfg.auto_recover
+        self.retract_timeout_s = retract_timeout_s
         self.violation: str | None = None
+        #: Why making the arm safe after the violation failed (None: it did not, or not yet).
+        self.retract_failure: str | None = None
         self.retracted = threading.Event()
         self._lock = threading.Lock()
         self.max_force_seen = 0.0
@@ -278,26 +289,53 @@ class SafetyMonitor:
         threading.Thread(target=self._stop_and_retract, name="safety-retract", daemon=True).start()
 
     def _stop_and_retract(self) -> None:
-        c = self.client
         try:
-            c.stop(self.violation or "safety")
-            state = c.arm_state()
-            if state.mode == m.ArmState.ERROR:
-                c.recover()
-            T = c.pose()
-            T[2, 3] = min(T[2, 3] + self.limits.retract_m, self.limits.workspace.max[2])
-            c.move_to(T, speed=self.limits.max_speed_m_s * 0.5)
+            self.retract_failure = self._make_safe()
+        except Exception as err:  # never lost: the run stops with it
+            self.retract_failure = f"the retract failed: {type(err).__name__}: {err}"
         finally:
             self.retracted.set()
 
+    def _make_safe(self) -> str | None:
+        """Stop, recover if allowed, retract; returns what went wrong, or None."""
+        c = self.client
+        stop = c.stop(self.violation or "safety")
+        if not stop.ok:
+            return f"the arm refused to stop: {stop.message}"
+        state = c.arm_state()
+        if state.mode == m.ArmState.ERROR:
+            if not self.auto_recover:
+                return (
+                    f"the arm is in error ({state.error}) and safety.auto_recover is off, so it was not "
+                    "recovered or moved: check the rig, recover the arm by hand (e.g. in Franka Desk), then "
+                    "run again (or set safety.auto_recover: true)"
+                )
+            rec = c.recover()
+            if not rec.ok:
+                return f"recovering the arm after the violation failed: {rec.message}"
+        T = c.pose()
+        T[2, 3] = min(T[2, 3] + self.limits.retract_m, self.limits.workspace.max[2])
+        reply = c.move_to(T, speed=self.limits.max_speed_m_s * 0.5)
+        if not reply.ok:
+            return f"the retract of {self.limits.retract_m:g} m was refused or failed: {reply.message}"
+        return None
+
     def check(self) -> None:
-        """Raise :class:`SafetyError` if a limit was violated (after the retract finished)."""
+        """Raise :class:`SafetyError` if a limit was violated (after the retract finished), or
+        :class:`RetractFailedError` if the arm could not be made safe."""
         if self.violation is not None:
-            self.retracted.wait(30.0)
+            if not self.retracted.wait(self.retract_timeout_s):
+                raise RetractFailedError(
+                    f"{self.violation}; the stop and retract did not finish within "
+                    f"{self.retract_timeout_s:g} s"
+                )
+            if self.retract_failure is not None:
+                raise RetractFailedError(f"{self.violation}; {self.retract_failure}")
             raise SafetyError(self.violation)
 
     def clear(self) -> None:
         with self._lock:
             self.violation = None
+            self.retract_failure = None
             self.retracted.clear()
             self.max_force_seen = 0.0

@@ -37,7 +37,15 @@ from rig import __version__, bus
 from rig import messages as m
 from rig.client import RigClient, SafetyMonitor
 from rig.config import RigConfig, load_config
-from rig.errors import BusTimeoutError, ConfigError, DeviceError, RecordingError, RigError, SafetyError
+from rig.errors import (
+    BusTimeoutError,
+    ConfigError,
+    DeviceError,
+    RecordingError,
+    RetractFailedError,
+    RigError,
+    SafetyError,
+)
 
 
 class Interrupted(RigError):
@@ -338,8 +346,10 @@ def _run_session(
                 client, monitor, rng, object_id, episode, sink, norm, T_base_camera, step_done
             )
             aborted = None
+            unsafe = False
             try:
                 protocol.run_episode(ctx)
+                monitor.check()  # a violation after the protocol's last check still aborts the episode
                 if protocol.name == "nominal_scan":
                     pts, normals = protocol.merged()
                     computed = normalization_from_nominal(pts)
@@ -356,6 +366,8 @@ def _run_session(
                             "points": str(len(pts)),
                         },
                     )
+            except RetractFailedError as err:
+                aborted, unsafe = f"safety: {err}", True
             except SafetyError as err:
                 aborted = f"safety: {err}"
             except Interrupted as err:
@@ -364,7 +376,16 @@ def _run_session(
                 aborted = f"device: {err}"
             except ProcessingError as err:
                 aborted = f"processing: {err}"
-            stats = recorder.end_episode(status="aborted" if aborted else "complete", reason=aborted or "")
+            # the stop handshake: every stream's last sequence number, from its device node over the bus;
+            # the recorder writes until it has seen each (or counts the shortfall as lost)
+            try:
+                expected = bus.last_sequences(client.session, keys, timeout_s=2.0)
+            except Exception as err:  # the episode still closes; its tail is then not accounted for
+                expected = {}
+                say(f"collect: episode {episode}: the stop handshake failed ({err}); closing without it")
+            stats = recorder.end_episode(
+                expected, status="aborted" if aborted else "complete", reason=aborted or "", timeout_s=5.0
+            )
             entry = {
                 "episode": episode,
                 "file": str(stats.path),
@@ -372,6 +393,8 @@ def _run_session(
                 "aborted": aborted,
                 "wrench_gaps": stats.wrench_gaps,
                 "flags": list(stats.flags),
+                "expected_last": dict(stats.expected_last),
+                "tail_missing": dict(stats.tail_missing),
             }
             result.episodes.append(entry)
             say(
@@ -379,6 +402,11 @@ def _run_session(
                 + (f" (ABORTED: {aborted})" if aborted else "")
                 + (f" [flags: {', '.join(stats.flags)}]" if stats.flags else "")
             )
+            if unsafe:
+                raise RetractFailedError(
+                    f"episode {episode} aborted ({aborted}); the run stops because the arm could not be made "
+                    "safe after the violation"
+                )
             if aborted and aborted.startswith("safety") and cfg.safety.on_violation == "exit":
                 raise SafetyError(f"episode {episode} aborted ({aborted}); safety.on_violation is 'exit'")
             if aborted and not aborted.startswith(("safety", "processing")):

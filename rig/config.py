@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import difflib
 import ipaddress
+import math
 import os
 import re
 from pathlib import Path
@@ -304,15 +305,37 @@ class WorkspaceConfig(_Model):
 
 
 class SafetyConfig(_Model):
-    """Limits enforced in code on every motion: a violation stops the motion and retracts."""
+    """Limits enforced in code on every motion: a violation stops the motion and retracts.
+
+    The arm node refuses (nothing moves) a move whose target leaves ``workspace``, that asks for more than
+    the speed limits, whose translation is longer than ``max_step_m``, or that would tilt the tool axis
+    (the wrist's z axis) more than ``max_tilt_rad`` from its orientation when the node started.
+    ``auto_recover``: after a violation leaves the arm in error (a reflex), recover it automatically before
+    retracting; None means on for the simulated arm and off for a real one, where an operator should look
+    first (the run then stops with the reason).
+    """
 
     workspace: WorkspaceConfig
     max_force_n: float = Field(gt=0, le=150)
     max_torque_nm: float = Field(gt=0, le=30)
     max_speed_m_s: float = Field(gt=0, le=1.0)
     max_angular_speed_rad_s: float = Field(gt=0, le=3.0)
+    #: Longest translation of one move (m): the protocols' longest single move is about 0.3 m.
+    max_step_m: float = Field(0.4, gt=0, le=1.0)
+    #: Largest tilt of the tool axis from its start orientation (rad): the nominal scan's views go to 1.2.
+    max_tilt_rad: float = Field(1.4, gt=0, le=math.pi)
     retract_m: float = Field(0.05, gt=0, le=0.3)
     on_violation: Literal["continue", "exit"] = "continue"
+    auto_recover: bool | None = None
+
+    @model_validator(mode="after")
+    def _retract_is_a_legal_move(self) -> SafetyConfig:
+        if self.retract_m > self.max_step_m:
+            raise ValueError(
+                f"retract_m ({self.retract_m:g} m) is longer than max_step_m ({self.max_step_m:g} m): "
+                "the arm node would refuse the retract after a violation"
+            )
+        return self
 
 
 class RigInfo(_Model):
@@ -459,6 +482,14 @@ class RigConfig(_Model):
                 f"unknown object {object_id!r}; the rig {self.rig.name!r} knows: "
                 f"{', '.join(sorted(self.objects))}"
             ) from None
+
+    @property
+    def auto_recover(self) -> bool:
+        """``safety.auto_recover``, or when not set: True for a simulated arm, False for a real one."""
+        if self.safety.auto_recover is not None:
+            return self.safety.auto_recover
+        arms = self.devices_of("arm")
+        return bool(arms) and all(d.backend == "sim" for d in arms.values())  # type: ignore[attr-defined]
 
     @property
     def is_simulated(self) -> bool:
@@ -683,7 +714,9 @@ def describe(cfg: RigConfig) -> str:
     ws = cfg.safety.workspace
     lines.append(
         f"  safety: workspace {ws.min} .. {ws.max} m, max force {cfg.safety.max_force_n} N, "
-        f"max torque {cfg.safety.max_torque_nm} N*m, max speed {cfg.safety.max_speed_m_s} m/s"
+        f"max torque {cfg.safety.max_torque_nm} N*m, max speed {cfg.safety.max_speed_m_s} m/s, "
+        f"max step {cfg.safety.max_step_m} m, max tilt {cfg.safety.max_tilt_rad} rad, automatic recovery "
+        f"after a reflex {'on' if cfg.auto_recover else 'off'}"
     )
     security = "mutual TLS" if cfg.zenoh.tls else "no TLS"
     if cfg.zenoh.insecure:

@@ -14,6 +14,7 @@ the builtins keeps working::
      |    +-- DeviceTimeoutError (TimeoutError)
      |    +-- MissingExtraError (ImportError)  a device SDK is not installed: names the extra to install
      |    +-- SafetyError                  a command refused or stopped by a safety limit
+     |         +-- RetractFailedError      after a violation the arm could not be made safe: the run stops
      +-- RecordingError (RuntimeError)     a recording is missing, corrupt or would be overwritten
 
 Vendor exceptions are wrapped with ``raise ... from err`` so the cause stays visible.
@@ -69,6 +70,11 @@ class MissingExtraError(DeviceError, ImportError):
 
 class SafetyError(DeviceError):
     """A command was refused, or a motion stopped, because it would break a safety limit."""
+
+
+class RetractFailedError(SafetyError):
+    """After a safety violation the stop, the recovery or the retract was refused or failed: the arm may
+    still be in contact or in error, so the whole run stops (not just the episode)."""
 
 
 class RecordingError(RigError, RuntimeError):

@@ -25,6 +25,8 @@ StopRequest            stop the arm now
 BiasRequest            zero the F/T sensor
 TriggerRequest         take one scan
 MountRequest           sim only: which tool is in the gripper, table or wok
+SequencesRequest       the stop handshake: ask a node for its streams' last sequence numbers
+StreamSequences        its answer: per stream key the last sequence number published
 CommandReply           the answer to any request: ok / refused / error / timeout, what happened
 StepRecord             the per-step record the trainer consumes
 SimTruth               sim only: ground-truth deformed surface, contact set, contact line, wrench
@@ -56,9 +58,12 @@ __all__ = [
     "PointField",
     "Pose",
     "Quaternion",
+    "SequencesRequest",
     "SimTruth",
     "StepRecord",
     "StopRequest",
+    "StreamSequence",
+    "StreamSequences",
     "TFMessage",
     "Time",
     "Transform",
@@ -400,6 +405,33 @@ class MoveRequest:
 class StopRequest:
     request_id: u32 = 0
     reason: str = ""
+
+
+@message("rig_msgs/msg/SequencesRequest", version=1)
+@dataclass(slots=True)
+class SequencesRequest:
+    """Ask a device node for the last sequence number each of its streams published (the stop handshake)."""
+
+    request_id: u32 = 0
+
+
+@message("rig_msgs/msg/StreamSequence", version=1)
+@dataclass(slots=True)
+class StreamSequence:
+    """One stream's full bus key and the envelope sequence number of its last published message (0: none)."""
+
+    key: str = ""
+    sequence: u64 = 0
+
+
+@message("rig_msgs/msg/StreamSequences", version=1)
+@dataclass(slots=True)
+class StreamSequences:
+    """A device node's answer to :class:`SequencesRequest`: every stream it publishes, and when it looked."""
+
+    request_id: u32 = 0
+    stamp: Time = field(default_factory=Time)
+    streams: list[StreamSequence] = field(default_factory=list)
 
 
 @message("rig_msgs/msg/BiasRequest", version=1)

@@ -277,6 +277,8 @@ class EpisodeStats:
     problems: list[str] = field(default_factory=list)
     step_flags: dict[str, int] = field(default_factory=dict)
     refused: dict[str, int] = field(default_factory=dict)
+    #: The stop handshake: per topic the last sequence number its publisher sent (what the writer waited for).
+    expected_last: dict[str, int] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -879,6 +881,7 @@ class EpisodeWriter:
             "streams": json.dumps({t: st.to_dict() for t, st in s.streams.items()}, sort_keys=True),
             "derived": json.dumps(s.derived, sort_keys=True),
             "tail_missing": json.dumps(s.tail_missing, sort_keys=True),
+            "expected_last": json.dumps(s.expected_last, sort_keys=True),
             "max_backlog": str(s.max_backlog),
             "max_lag_s": f"{s.max_lag_s:.3f}",
             "problems": json.dumps(s.problems),
@@ -1346,6 +1349,7 @@ class Recorder:
             pending.done.set()
             return
         for k, v in pending.expected.items():
+            w.stats.expected_last[topic_for_key(k)] = v
             seen = self._last_seen.get(k, 0)
             if seen < v:
                 w.stats.tail_missing[topic_for_key(k)] = v - seen

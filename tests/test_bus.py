@@ -210,3 +210,26 @@ def test_port_in_use_is_a_clear_error(rig_config) -> None:
 
 def test_free_port_helper_gives_distinct_ports() -> None:
     assert free_port() > 0
+
+
+def test_the_stop_handshake_reports_each_streams_last_sequence(peers) -> None:
+    device, tool, keys = peers
+    ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
+    arm = bus.StreamPublisher(device, keys.stream("arm", "state"), m.ArmState)
+    handles = [
+        bus.serve_sequences(device, keys, "ft", [ft]),
+        bus.serve_sequences(device, keys, "arm", [arm]),
+    ]
+    try:
+        for _ in range(17):
+            ft.publish(m.WrenchSample())
+        for _ in range(3):
+            arm.publish(m.ArmState())
+        assert bus.last_sequences(tool, keys, timeout_s=5.0) == {ft.key: 17, arm.key: 3}
+        ft.publish(m.WrenchSample())
+        assert bus.last_sequences(tool, keys, timeout_s=5.0)[ft.key] == 18
+        other = bus.Keys("another-rig")
+        assert bus.last_sequences(tool, other, timeout_s=0.5) == {}, "only this rig's nodes answer"
+    finally:
+        for h in handles:
+            h.undeclare()

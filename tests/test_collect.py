@@ -6,6 +6,7 @@ minutes on two cores: they are marked slow and run in CI with `make test`.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -92,6 +93,56 @@ def test_spatula_table_two_episodes_read_back(nominal_dir: Path, tmp_path: Path)
             assert s.in_contact, f"contact lost at step {s.step}"
 
 
+def test_every_published_sequence_is_recorded_or_counted(
+    nominal_dir: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The stop handshake: at the end of an episode collect asks every device node, over the bus, for its
+    streams' last sequence numbers and the recorder writes until it has seen them. Every sequence number a
+    device published from the episode's first message up to that stop is in the file, or counted lost (a
+    gap, or the tail the handshake never saw), in episode_end and in `rig info`."""
+    from drivers.host import DeviceHost
+    from rig import bus
+    from rig.config import load_config
+    from rig.recording import format_info, info
+
+    answered: dict[str, int] = {}
+    plain = bus.StreamPublisher.last_sequence
+
+    def spied(self) -> int:  # what the device nodes answer the handshake with (the devices run in-process)
+        seq = plain.fget(self)  # type: ignore[attr-defined]
+        answered[self.key] = seq
+        return seq
+
+    monkeypatch.setattr(bus.StreamPublisher, "last_sequence", property(spied))
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg_path = sim_config(tmp_path)
+    with DeviceHost(load_config(cfg_path), seed=0):
+        res = collect("spatula_table", rig=cfg_path, episodes=1, steps=2, out=out, progress=False, say=quiet)
+    (ep,) = res.episodes
+    assert not ep["aborted"], ep
+    assert answered, "collect asked the device nodes for their last sequence numbers"
+    f = Path(ep["file"])
+    end = read_episode(f).meta("episode_end")
+    streams = json.loads(end["streams"])
+    expected = json.loads(end["expected_last"])
+    tail = json.loads(end["tail_missing"])
+    assert expected == {f"/{k.split('/', 2)[2]}": v for k, v in answered.items()}
+    assert {"/ft/wrench", "/arm/state", "/scanner/cloud", "/sim/truth"} <= set(expected)
+    seqs: dict[str, set[int]] = {}
+    for msg in read_episode(f).messages(list(expected)):
+        seqs.setdefault(msg.topic, set()).add(msg.sequence)
+    for topic, last in expected.items():
+        first = streams[topic]["first_sequence"]
+        absent = set(range(first, last + 1)) - seqs.get(topic, set())
+        counted = streams[topic]["missing"] + tail.get(topic, 0)
+        assert len(absent) <= counted, f"{topic}: {sorted(absent)[:10]} neither recorded nor counted lost"
+        assert max(seqs[topic]) >= last or tail.get(topic), f"{topic}: tail not recorded and not counted"
+    text = format_info(info(f))
+    for topic, n in tail.items():
+        assert f"{topic} {n}" in text
+    assert ("lost at the stop" in text) == bool(tail)
+
+
 def test_same_seed_same_actions(nominal_dir: Path, tmp_path: Path) -> None:
     out = with_nominal(nominal_dir, tmp_path)
     cfg = sim_config(tmp_path)
@@ -127,6 +178,42 @@ def test_force_limit_aborts_and_retracts(nominal_dir: Path, tmp_path: Path) -> N
     t_trip = next(t for t, fn in forces if fn > 3.0)
     z_trip = min(z for t, z in zs if abs(t - t_trip) < 50_000_000)
     assert zs[-1][1] >= z_trip + 0.04, "the arm retracted upward after the violation"
+
+
+def test_a_refused_retract_stops_the_run(nominal_dir: Path, tmp_path: Path, monkeypatch) -> None:
+    """After a violation the retract is refused: the episode is closed as aborted with both reasons and the
+    run stops (no next episode, even with safety.on_violation: continue), raising RetractFailedError."""
+    import threading as _threading
+
+    from rig.client import RigClient
+    from rig.errors import RetractFailedError
+
+    real_move = RigClient.move_to
+
+    def move_to(self, T, *args, **kwargs):
+        if _threading.current_thread().name == "safety-retract":
+            return m.CommandReply(code=m.CommandReply.REFUSED, message="refused by the test")
+        return real_move(self, T, *args, **kwargs)
+
+    monkeypatch.setattr(RigClient, "move_to", move_to)
+    out = with_nominal(nominal_dir, tmp_path)
+    with pytest.raises(RetractFailedError) as err:
+        collect(
+            "spatula_table",
+            rig=sim_config(tmp_path, max_force_n=3.0, on_violation="continue"),
+            episodes=2,
+            steps=2,
+            out=out,
+            progress=False,
+            say=quiet,
+        )
+    msg = str(err.value)
+    assert "episode 0 aborted" in msg and "the run stops" in msg
+    assert "force" in msg and "the retract of 0.05 m was refused or failed: refused by the test" in msg
+    (session,) = out.glob("*_spatula_table_*")
+    assert episode_state(session / "episode_0000.mcap") == "aborted"
+    assert "refused by the test" in read_episode(session / "episode_0000.mcap").meta("episode_end")["reason"]
+    assert not (session / "episode_0001.mcap").exists(), "no further episode after an unsafe stop"
 
 
 def _cli(*args: str, **kw) -> subprocess.Popen:

@@ -284,3 +284,28 @@ def test_transform_rotation_forms() -> None:
     raw["frames"]["camera_to_base"]["rpy"] = [0, 0, 1]
     with pytest.raises(ConfigError, match="either rpy or quaternion"):
         parse_config(raw, "x.yaml")
+
+
+def test_step_tilt_and_recovery_limits_are_validated(tmp_path: Path) -> None:
+    raw = minimal_raw_config()
+    cfg = load_config(write(tmp_path, raw))
+    assert (cfg.safety.max_step_m, cfg.safety.max_tilt_rad, cfg.safety.auto_recover) == (0.4, 1.4, None)
+    for field, value, needle in [
+        ("max_step_m", 0, "safety.max_step_m: input should be greater than 0"),
+        ("max_step_m", 2.0, "safety.max_step_m: input should be less than or equal to 1"),
+        ("max_tilt_rad", -0.1, "safety.max_tilt_rad: input should be greater than 0"),
+        ("max_tilt_rad", 4.0, "safety.max_tilt_rad: input should be less than or equal to 3.14159"),
+        ("auto_recover", "maybe", "safety.auto_recover"),
+    ]:
+        bad = minimal_raw_config()
+        bad["safety"][field] = value
+        check_error(tmp_path, bad, needle)
+    bad = minimal_raw_config()
+    bad["safety"].update(max_step_m=0.04, retract_m=0.05)
+    check_error(
+        tmp_path, bad, "retract_m (0.05 m) is longer than max_step_m (0.04 m)", "would refuse the retract"
+    )
+    shipped = load_config(repo_configs_dir() / "sim.yaml")
+    assert shipped.auto_recover and shipped.safety.max_step_m == 0.4
+    lab = load_config(lab_example_with_certs(tmp_path))
+    assert lab.safety.auto_recover is False and not lab.auto_recover and lab.safety.max_step_m == 0.35

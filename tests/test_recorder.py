@@ -358,10 +358,11 @@ def test_stop_handshake_waits_and_reports_a_lost_tail(peers, tmp_path: Path) -> 
         # it waited for the tail until the timeout (the monotonic clock never runs short), then gave up and
         # counted the shortfall; the upper bound only catches a hang
         assert 0.3 <= time.monotonic() - t0 < 60
-    assert stats.tail_missing == {"/ft/wrench": 5}
+    assert stats.tail_missing == {"/ft/wrench": 5} and stats.expected_last == {"/ft/wrench": 206}
     assert "tail_lost" in stats.flags and not stats.ok
     end = read_episode(tmp_path / episode_filename(1)).meta(META_EPISODE_END)
     assert end is not None and json.loads(end["tail_missing"]) == {"/ft/wrench": 5}
+    assert json.loads(end["expected_last"]) == {"/ft/wrench": 206}
 
 
 def test_recorder_refuses_misuse(peers, tmp_path: Path) -> None:

@@ -1,8 +1,10 @@
 """The arm node: ``rig/<rig>/<arm>/state`` at the configured rate, commands ``move``, ``stop``, ``recover``.
 
-Safety lives here, so every backend gets it: a move whose target lies outside the workspace box, or that
-asks for more than the rig's speed limits, is refused with a clear message and nothing moves. Only one
-motion runs at a time; ``stop`` aborts it at once.
+Safety lives here, so every backend gets it: a move whose target lies outside the workspace box, that
+asks for more than the rig's speed limits, that travels farther than ``safety.max_step_m`` in one move, or
+that would tilt the tool axis (the wrist's z axis) more than ``safety.max_tilt_rad`` from its orientation
+when the node started, is refused with a clear message and nothing moves. Only one motion runs at a time;
+``stop`` aborts it at once.
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ class ArmNode(DeviceNode):
         self.period = 1.0 / state_rate_hz
         self._motion_lock = threading.Lock()
         self._abort = threading.Event()
+        #: The wrist orientation when the node started: the reference of the tilt limit.
+        self.start_orientation: np.ndarray | None = None
+
+    def _connected(self) -> None:
+        self.start_orientation = self.arm.read_state().T_base_wrist[:3, :3].copy()
 
     def _handlers(self) -> dict:
         return {"move": self._on_move, "stop": self._on_stop, "recover": self._on_recover}
@@ -77,6 +84,19 @@ class ArmNode(DeviceNode):
                 if not l_ <= v <= h
             ]
             return f"target outside the workspace box: {', '.join(axes)} m"
+        step = float(np.linalg.norm(p - current[:3, 3]))
+        if step > s.max_step_m:
+            return (
+                f"the move travels {step:.3f} m, more than one move may ({s.max_step_m:g} m, "
+                "safety.max_step_m): split it into shorter moves"
+            )
+        if self.start_orientation is not None:
+            tilt = tilt_angle(self.start_orientation, R)
+            if tilt > s.max_tilt_rad:
+                return (
+                    f"the target tilts the tool axis {tilt:.3f} rad ({np.degrees(tilt):.0f} deg) from its "
+                    f"start orientation, more than {s.max_tilt_rad:g} rad (safety.max_tilt_rad)"
+                )
         if req.max_speed <= 0 or req.max_speed > s.max_speed_m_s:
             return (
                 f"max_speed {req.max_speed:g} m/s is outside (0, {s.max_speed_m_s:g}] (safety.max_speed_m_s)"
@@ -151,6 +171,13 @@ class ArmNode(DeviceNode):
                 next_t = time.monotonic()
 
 
+def tilt_angle(R_start: np.ndarray, R: np.ndarray) -> float:
+    """The angle (rad) between the tool axis (the wrist's z axis) of two orientations: rotations about the
+    axis itself are no tilt."""
+    c = float(np.clip(np.asarray(R_start)[:, 2] @ np.asarray(R)[:, 2], -1.0, 1.0))
+    return float(np.arccos(c))
+
+
 def state_message(r: ArmReading, frame: str = "base") -> m.ArmState:
     mode = m.ArmState.ERROR if r.error else (m.ArmState.MOVING if r.moving else m.ArmState.IDLE)
     return m.ArmState(
@@ -176,4 +203,4 @@ def reading_from_message(msg: m.ArmState) -> ArmReading:
     )
 
 
-__all__ = ["ArmNode", "ArmReading", "reading_from_message", "resolve_target", "state_message"]
+__all__ = ["ArmNode", "ArmReading", "reading_from_message", "resolve_target", "state_message", "tilt_angle"]

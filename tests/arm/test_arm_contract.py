@@ -121,7 +121,7 @@ def arm(kind: ArmKind) -> Iterator[ArmBackend]:
         backend.close()
 
 
-def safety_around(p: np.ndarray, half: float = 0.1) -> SafetyConfig:
+def safety_around(p: np.ndarray, half: float = 0.1, **limits: float) -> SafetyConfig:
     lo, hi = np.asarray(p) - half, np.asarray(p) + half
     lo[2] = max(lo[2], 0.0)
     return SafetyConfig(
@@ -130,6 +130,7 @@ def safety_around(p: np.ndarray, half: float = 0.1) -> SafetyConfig:
         max_torque_nm=3,
         max_speed_m_s=0.1,
         max_angular_speed_rad_s=0.5,
+        **limits,
     )
 
 
@@ -213,11 +214,12 @@ def test_move_timeout_leaves_the_arm_where_it_was(arm: ArmBackend) -> None:
 # --- through the node on Zenoh ------------------------------------------------------------------------------
 @contextlib.contextmanager
 def serving(
-    arm_backend: ArmBackend, peers, rate_hz: float = 200.0
+    arm_backend: ArmBackend, peers, rate_hz: float = 200.0, **limits: float
 ) -> Iterator[tuple[ArmNode, object, object]]:
     device, tool, keys = peers
     T0 = arm_backend.read_state().T_base_wrist
-    node = ArmNode(device, keys, "arm", arm_backend, safety_around(T0[:3, 3]), state_rate_hz=rate_hz)
+    safety = safety_around(T0[:3, 3], **limits)
+    node = ArmNode(device, keys, "arm", arm_backend, safety, state_rate_hz=rate_hz)
     watcher = bus.AliveWatcher(tool, keys)
     node.start()
     try:
@@ -319,6 +321,39 @@ def test_safety_refusals_move_nothing(arm: ArmBackend, peers) -> None:
         for reply in (outside, relative_out, fast, spin):
             np.testing.assert_allclose(reply.pose.to_matrix(), T0, atol=1e-4)
         assert pose_error(arm.read_state().T_base_wrist, T0)[0] < 1e-4, "nothing moved"
+
+
+def test_step_and_tilt_limits_move_nothing(arm: ArmBackend, peers) -> None:
+    """One move may not travel farther than safety.max_step_m, nor tilt the tool axis more than
+    safety.max_tilt_rad from where it pointed when the node started; a turn about the axis is no tilt."""
+    from drivers.arm.node import tilt_angle
+    from rig.messages import rpy_to_matrix
+
+    def turned(T: np.ndarray, rx: float = 0.0, rz: float = 0.0) -> np.ndarray:
+        out = T.copy()
+        out[:3, :3] = T[:3, :3] @ rpy_to_matrix(rx, 0.0, rz)  # about the wrist's own x (tilt) or z (no tilt)
+        return out
+
+    with serving(arm, peers, max_step_m=0.05, max_tilt_rad=0.3) as (node, tool, keys):
+        T0 = arm.read_state().T_base_wrist
+        far = call_move(tool, keys, m.Pose.from_matrix(offset(T0, dx=0.04, dy=0.04)), max_speed=0.05)
+        assert far.code == m.CommandReply.REFUSED, far.message
+        assert "travels 0.057 m, more than one move may (0.05 m, safety.max_step_m)" in far.message
+        steep = call_move(tool, keys, m.Pose.from_matrix(turned(T0, rx=0.35)), max_angular_speed=0.3)
+        assert steep.code == m.CommandReply.REFUSED and "safety.max_tilt_rad" in steep.message, steep.message
+        assert "tilts the tool axis 0.350 rad" in steep.message
+        assert pose_error(arm.read_state().T_base_wrist, T0)[0] < 1e-4, "nothing moved"
+        near = call_move(tool, keys, m.Pose.from_matrix(offset(T0, dx=0.03)), max_speed=0.05)
+        assert near.ok, near.message
+        spun = call_move(tool, keys, m.Pose.from_matrix(turned(near.pose.to_matrix(), rz=0.35)))
+        assert spun.ok, f"a turn about the tool axis is no tilt: {spun.message}"
+        tilted = turned(spun.pose.to_matrix(), rx=0.2)
+        assert call_move(tool, keys, m.Pose.from_matrix(tilted), max_angular_speed=0.3).ok
+        # a further 0.15 rad is only 0.15 from here, but 0.35 from the start orientation: refused
+        more = call_move(tool, keys, m.Pose.from_matrix(turned(tilted, rx=0.15)), max_angular_speed=0.3)
+        assert more.code == m.CommandReply.REFUSED and "from its start orientation" in more.message
+        assert node.start_orientation is not None
+        assert tilt_angle(node.start_orientation, arm.read_state().T_base_wrist[:3, :3]) < 0.3
 
 
 def test_error_mid_motion_is_reported_refused_and_recovered(kind: ArmKind, arm: ArmBackend, peers) -> None:
