@@ -456,7 +456,12 @@ def call(session: zenoh.Session, key: str, request: Any, timeout_s: float = 5.0)
     for r in replies:
         if r.ok is not None:
             return decode(CommandReply, r.ok.payload.to_bytes())
-        raise BusError(f"{key}: the device answered with an error: {r.err.payload.to_string()}")
+        text = r.err.payload.to_string()
+        if text == "Timeout":  # Zenoh's own reply when the queryable did not answer within the timeout
+            raise BusTimeoutError(
+                f"{key}: the device did not answer within {timeout_s:g} s (it is up, but busy or stuck)"
+            )
+        raise BusError(f"{key}: the device answered with an error: {text}")
     raise BusTimeoutError(f"{key}: no reply within {timeout_s:g} s; is the device up? (`rig devices`)")
 
 

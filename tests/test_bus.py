@@ -233,3 +233,27 @@ def test_the_stop_handshake_reports_each_streams_last_sequence(peers) -> None:
     finally:
         for h in handles:
             h.undeclare()
+
+
+def test_a_command_answered_too_late_is_a_timeout(peers) -> None:
+    """Zenoh ends a query whose queryable does not answer in time with an error reply "Timeout": that is a
+    BusTimeoutError (callers treat it as a device timeout), not an error the device answered with."""
+    device, tool, keys = peers
+    release = threading.Event()
+
+    def slow(req: m.StopRequest) -> m.CommandReply:
+        release.wait(10)
+        return bus.reply(req.request_id)
+
+    q = bus.serve_command(device, keys.command("arm", "stop"), m.StopRequest, slow)
+    querier = tool.declare_querier(keys.command("arm", "stop"))
+    deadline = time.monotonic() + 10
+    while not querier.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)  # until the tool knows the queryable (no event to await in zenoh-python)
+    querier.undeclare()
+    try:
+        with pytest.raises(bus.BusTimeoutError, match=r"did not answer within 0\.3 s"):
+            bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 0.3)
+    finally:
+        release.set()
+        q.undeclare()
