@@ -4,11 +4,19 @@ Backends are looked up by name (STYLE: python-can's ``"module:Class"`` table) an
 config asks for them, so the simulated rig needs no device SDK and a missing SDK breaks only its backend.
 On the simulated rig one :class:`~drivers.sim.host.SimWorldHost` feeds all three sim devices, and a
 ``sim`` node serves ``rig/<rig>/sim/mount`` and publishes ``rig/<rig>/sim/truth`` with each scan.
+
+A host says who it is: every device it runs answers ``rig/<rig>/<device>/owner`` with a
+:class:`~rig.messages.ProcessInfo` (host name, pid, command, start time, and who started it). It refuses to
+start devices the rig already runs (their liveliness tokens are visible), or on an endpoint another device
+host holds, naming that process.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import socket
+import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -18,7 +26,19 @@ from drivers.base import Backend, DeviceNode
 from rig import bus
 from rig import messages as m
 from rig.config import RigConfig
-from rig.errors import DeviceError, MissingExtraError
+from rig.errors import BusError, DeviceError, MissingExtraError
+
+#: Set by a process that starts a device host for itself (``rig collect`` and its sim rig): who that is.
+STARTED_BY_ENV = "RIG_STARTED_BY"
+STARTED_BY_PID_ENV = "RIG_STARTED_BY_PID"
+
+
+def _int_env(name: str) -> int:
+    try:
+        return max(0, int(os.environ.get(name, "0")))
+    except ValueError:
+        return 0
+
 
 #: (kind, backend) -> ("module:factory", extra that provides its SDK or None)
 BACKENDS: dict[tuple[str, str], tuple[str, str | None]] = {
@@ -97,7 +117,13 @@ class DeviceHost:
     """Builds and runs the nodes of one host of a rig. Use as a context manager or call start/close."""
 
     def __init__(
-        self, cfg: RigConfig, host: str | None = None, *, seed: int = 0, listen: list[str] | None = None
+        self,
+        cfg: RigConfig,
+        host: str | None = None,
+        *,
+        seed: int = 0,
+        listen: list[str] | None = None,
+        command: str | None = None,
     ) -> None:
         self.cfg = cfg
         self.host = host or next(iter(cfg.hosts))
@@ -109,6 +135,18 @@ class DeviceHost:
         if not self.devices:
             raise DeviceError(f"no device of {cfg.source} runs on host {self.host!r}")
         self._listen = listen
+        #: Who serves these devices, as ``rig/<rig>/<device>/owner`` answers (``started_by`` from the
+        #: environment: ``RIG_STARTED_BY``/``RIG_STARTED_BY_PID``, set by ``rig collect`` for its sim rig).
+        self.info = m.ProcessInfo(
+            hostname=socket.gethostname(),
+            pid=os.getpid(),
+            command=command or f"device host {cfg.rig.name}/{self.host}",
+            rig_host=self.host,
+            started=m.Time.from_ns(time.time_ns()),
+            started_by=os.environ.get(STARTED_BY_ENV, ""),
+            started_by_pid=_int_env(STARTED_BY_PID_ENV),
+        )
+        self._owner_queryables: list[zenoh.Queryable] = []
         self.session: zenoh.Session | None = None
         self.nodes: list[DeviceNode] = []
         self.world: Any = None
@@ -122,9 +160,32 @@ class DeviceHost:
         self.close()
 
     def start(self) -> None:
-        self.session = bus.open_session(self.cfg, self.host, listen=self._listen)
+        """Open the session, refuse to start devices the rig already runs elsewhere (naming who runs them),
+        then build and start the nodes."""
         try:
-            if any(d.backend == "sim" for d in self.devices.values()):  # type: ignore[attr-defined]
+            self.session = bus.open_session(self.cfg, self.host, listen=self._listen)
+        except BusError as err:
+            if "in use" not in str(err):
+                raise
+            holder = self._who_listens()
+            if holder is None:
+                raise
+            raise DeviceError(
+                f"cannot serve {self.cfg.rig.name}/{self.host}: its endpoint is in use by {holder}; stop "
+                "that first (or use its devices: `rig collect` uses devices that are already running)"
+            ) from err
+        try:
+            names = set(self.devices) | ({"sim"} if self._has_sim() else set())
+            running = names & set(bus.alive_devices(self.session, self.keys, timeout_s=1.0))
+            if running:
+                owners = bus.device_owners(self.session, self.keys, timeout_s=2.0)
+                who = bus.describe_owners({d: i for d, i in owners.items() if d in running})
+                raise DeviceError(
+                    f"device(s) {', '.join(sorted(running))} of rig {self.cfg.rig.name!r} already run"
+                    + (f" ({who})" if who else "")
+                    + "; one rig runs one set of devices: stop those first"
+                )
+            if self._has_sim():
                 self._make_world()
             sim_node = SimNode(self.session, self.keys, self.world) if self.world is not None else None
             for name, dev in self.devices.items():
@@ -132,10 +193,30 @@ class DeviceHost:
             if sim_node is not None:
                 self.nodes.append(sim_node)
             for node in self.nodes:
+                self._owner_queryables.append(
+                    bus.serve_owner(self.session, self.keys, node.device, self.info)
+                )
+            for node in self.nodes:
                 node.start()
         except BaseException:
             self.close()
             raise
+
+    def _has_sim(self) -> bool:
+        return any(d.backend == "sim" for d in self.devices.values())  # type: ignore[attr-defined]
+
+    def _who_listens(self) -> str | None:
+        """Who serves the devices behind this host's endpoints, when they are taken (or None)."""
+        endpoints = self._listen or list(self.cfg.hosts[self.host].listen)
+        try:
+            probe = bus.open_session(self.cfg, None, connect=endpoints)
+        except BusError:
+            return None
+        try:
+            owners = bus.device_owners(probe, self.keys, timeout_s=2.0)
+        finally:
+            probe.close()
+        return bus.describe_owners(owners) or None
 
     def _make_world(self) -> None:
         from drivers.sim.host import SimWorldHost
@@ -170,6 +251,9 @@ class DeviceHost:
         for node in reversed(self.nodes):
             node.close()
         self.nodes.clear()
+        for q in self._owner_queryables:
+            q.undeclare()
+        self._owner_queryables.clear()
         for closer in reversed(self._closers):
             closer()
         self._closers.clear()

@@ -6,6 +6,9 @@ Keys (``<rig>`` is ``rig.name`` from the config)::
     rig/<rig>/<device>/<command>    command queryables, e.g. rig/sim/arm/move, rig/sim/ft/bias
     rig/<rig>/alive/<device>        liveliness tokens, one per running device node
     rig/<rig>/<device>/sequences    every node: its streams' last sequence numbers (the stop handshake)
+    rig/<rig>/<device>/owner        every node of a device host: which process serves it (ProcessInfo)
+    rig/<rig>/<arm>/claim           the arm node: claim the commanding role (one commander per rig)
+    rig/<rig>/commander/<id>        liveliness token of the process that holds the commanding role
 
 Sessions are peers with multicast and gossip scouting off: a process finds the others only through the
 endpoints the config lists. A device host (``rig up --host NAME``) listens on its host's endpoints and
@@ -23,6 +26,7 @@ losing samples.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -42,6 +46,8 @@ from rig.errors import BusError, BusTimeoutError, MessageError
 from rig.messages import (
     REPLY_CODES,
     CommandReply,
+    OwnerRequest,
+    ProcessInfo,
     SequencesRequest,
     StreamSequence,
     StreamSequences,
@@ -51,6 +57,12 @@ from rig.messages import (
 ENVELOPE = struct.Struct("<QQ")
 #: Every device node serves ``rig/<rig>/<device>/sequences``: its streams' last sequence numbers.
 SEQUENCES_COMMAND = "sequences"
+#: Every device host serves ``rig/<rig>/<device>/owner`` for its devices: which process serves them.
+OWNER_COMMAND = "owner"
+#: The arm node serves ``rig/<rig>/<arm>/claim``: the commanding role of the rig (one commander at a time).
+CLAIM_COMMAND = "claim"
+#: Key segments that are not device names (``rig/<rig>/alive/...``, ``rig/<rig>/commander/...``).
+RESERVED_NAMES = ("alive", "commander")
 _LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
 
@@ -69,6 +81,14 @@ class Keys:
 
     def alive(self, device: str) -> str:
         return f"{self.prefix}/alive/{device}"
+
+    def commander(self, token_id: str) -> str:
+        """The liveliness token of a process holding the commanding role."""
+        return f"{self.prefix}/commander/{token_id}"
+
+    @property
+    def all_commanders(self) -> str:
+        return f"{self.prefix}/commander/*"
 
     @property
     def all_alive(self) -> str:
@@ -215,6 +235,9 @@ class RawMessage:
     sequence: int
     device_time_ns: int
     recv_time_ns: int
+    #: The publishing entity (``<zenoh id>/<entity id>``) when the publisher said (rig's publishers do), or
+    #: "": two sources on one stream are two publishers (another rig's devices on the same keys).
+    source: str = ""
 
     def decode(self, msg_type: type) -> Any:
         expected = schema_of(msg_type).zenoh_schema
@@ -252,6 +275,8 @@ class StreamPublisher:
         else:
             kwargs["congestion_control"] = zenoh.CongestionControl.DROP
         self._pub = session.declare_publisher(key, **kwargs)
+        self._id = self._pub.id  # names this publisher in every sample (SourceInfo), so a second is seen
+        self.source = f"{self._id.zid}/{self._id.eid}"
         self._closed = False
 
     def publish(self, msg: Any, device_time_ns: int | None = None) -> int:
@@ -274,7 +299,9 @@ class StreamPublisher:
             self.sequence += 1
             seq = self.sequence
             stamp = time.time_ns() if device_time_ns is None else device_time_ns
-            self._pub.put(payload, attachment=ENVELOPE.pack(seq, stamp))
+            self._pub.put(
+                payload, attachment=ENVELOPE.pack(seq, stamp), source_info=zenoh.SourceInfo(self._id, seq)
+            )
         return seq
 
     def close(self) -> None:
@@ -294,6 +321,8 @@ def raw_message(sample: zenoh.Sample) -> RawMessage:
         seq, stamp = ENVELOPE.unpack(raw_att)
     else:
         seq, stamp = 0, recv
+    si = sample.source_info
+    source = "" if si is None else f"{si.source_id.zid}/{si.source_id.eid}"
     return RawMessage(
         str(sample.key_expr),
         sample.payload.to_bytes(),
@@ -301,6 +330,7 @@ def raw_message(sample: zenoh.Sample) -> RawMessage:
         seq,
         stamp,
         recv,
+        source,
     )
 
 
@@ -406,6 +436,58 @@ def serve_sequences(
         query.drop()
 
     return session.declare_queryable(key, on_query)
+
+
+def serve_owner(session: zenoh.Session, keys: Keys, device: str, info: ProcessInfo) -> zenoh.Queryable:
+    """Serve ``rig/<rig>/<device>/owner``: which process serves ``device`` (answers an OwnerRequest)."""
+    key = keys.command(device, OWNER_COMMAND)
+    encoding = _encoding_for(ProcessInfo)
+
+    def on_query(query: zenoh.Query) -> None:
+        request_id = 0
+        if query.payload is not None:
+            try:
+                request_id = decode(OwnerRequest, query.payload.to_bytes()).request_id
+            except MessageError:
+                request_id = 0
+        answer = dataclasses.replace(info, request_id=request_id)
+        query.reply(key, encode(answer), encoding=encoding)
+        query.drop()
+
+    return session.declare_queryable(key, on_query)
+
+
+def device_owners(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, ProcessInfo]:
+    """Which process serves each device of the rig that answers (``{device: ProcessInfo}``)."""
+    out: dict[str, ProcessInfo] = {}
+    replies = session.get(
+        keys.command("*", OWNER_COMMAND),
+        payload=encode(OwnerRequest(next_request_id())),
+        encoding=_encoding_for(OwnerRequest),
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+    )
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            info = decode(ProcessInfo, r.ok.payload.to_bytes())
+        except MessageError:
+            continue
+        device = str(r.ok.key_expr)[len(keys.prefix) + 1 :].split("/", 1)[0]
+        out[device] = info
+    return out
+
+
+def describe_owners(owners: dict[str, ProcessInfo]) -> str:
+    """``arm, ft, scanner, sim: rig up (pid 4321 on host ws, ...)``, one entry per process."""
+    by_process: dict[tuple[str, int, int], list[str]] = {}
+    infos: dict[tuple[str, int, int], ProcessInfo] = {}
+    for device, info in sorted(owners.items()):
+        k = (info.hostname, info.pid, info.started.to_ns())
+        by_process.setdefault(k, []).append(device)
+        infos[k] = info
+    return "; ".join(f"{', '.join(devs)}: {infos[k].describe()}" for k, devs in by_process.items())
 
 
 def last_sequences(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, int]:

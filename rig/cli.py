@@ -73,6 +73,14 @@ def up(
         str | None, typer.Option("--host", help="Which host of the config this is (default: the first).")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the simulated world (sim devices only).")] = 0,
+    stop_with_stdin: Annotated[
+        bool,
+        typer.Option(
+            "--stop-with-stdin",
+            help="Also stop when stdin reaches its end: a parent process holding the other end of a pipe "
+            "takes these devices down with it, however it ends (rig collect starts its sim rig so).",
+        ),
+    ] = False,
 ) -> None:
     """Start the device nodes the rig config puts on this host, until Ctrl-C.
 
@@ -88,7 +96,21 @@ def up(
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with DeviceHost(cfg, host, seed=seed) as dh:
+    if stop_with_stdin:
+
+        def watch_stdin() -> None:  # EOF: the parent closed its end, or died (the kernel closed it)
+            try:
+                while sys.stdin.buffer.read1(4096):
+                    pass
+            except (OSError, ValueError):
+                pass
+            stop.set()
+
+        threading.Thread(target=watch_stdin, name="stdin-watch", daemon=True).start()
+    command = "rig up " + " ".join(
+        [*(["--rig", str(rig)] if rig else []), *(["--host", host] if host else []), "--seed", str(seed)]
+    )
+    with DeviceHost(cfg, host, seed=seed, command=command) as dh:
         names = ", ".join(n.device for n in dh.nodes)
         endpoints = ", ".join(cfg.hosts[dh.host].listen)
         typer.echo(

@@ -4,7 +4,9 @@ The flow for one call (see :func:`collect`):
 
 1. load the rig config and the protocol (YAML defaults, then ``--episodes``/``--steps``);
 2. reach the devices over Zenoh; on the simulated rig start them in a ``rig up`` child process when they
-   are not alive yet, and stop them at the end;
+   are not alive yet (it stops with collect, however collect ends), and stop them at the end; devices that
+   already run are used, and collect says whose they are; then claim the rig's commanding role at the arm
+   node (one commander per rig: a second collect is refused here, naming the first, before anything moves);
 3. for a contact protocol, find the object's nominal scan in the output folder, or run ``nominal_scan``
    first (and say so): its normalization is used for every step;
 4. make a new session folder (or continue one with ``--resume``), write ``session.yaml``, and record each
@@ -19,11 +21,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,10 +68,18 @@ class CollectResult:
         return [e for e in self.episodes if e.get("aborted")]
 
 
-# --- devices --------------------------------------------------------------------------------------
+# --- devices ---------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus.AliveWatcher]:
-    """Wait for every configured device's liveliness token; on the sim rig start ``rig up`` if needed."""
+    """Wait for every configured device's liveliness token; on the sim rig start ``rig up`` if needed.
+
+    Devices that are already running are used, and collect says whose they are (which process, started by
+    whom). A ``rig up`` child it starts watches a pipe from this process (``--stop-with-stdin``) and runs in
+    its own session: it stops when collect closes the pipe or dies however it dies (the kernel closes the
+    pipe), and a Ctrl-C at the terminal reaches collect (which finishes its step) but not the devices.
+    """
+    from drivers.host import STARTED_BY_ENV, STARTED_BY_PID_ENV
+
     keys = bus.Keys(cfg.rig.name)
     watcher = bus.AliveWatcher(session, keys)
     wanted = set(cfg.devices) | ({"sim"} if cfg.is_simulated else set())
@@ -74,37 +87,108 @@ def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus
     try:
         try:
             watcher.wait_for(wanted, 1.0)
+            say(f"collect: {_whose(session, keys, cfg)}")
         except BusTimeoutError:
             if not cfg.is_simulated:
                 watcher.wait_for(wanted, 10.0)  # raises with the missing devices named
-            say(f"collect: starting the simulated rig ({', '.join(sorted(cfg.devices))}) in a child process")
-            cmd = [sys.executable, "-m", "rig.cli", "up", "--seed", str(seed)]
-            if cfg.source is not None:
-                cmd += ["--rig", str(cfg.source)]
-            child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
-            deadline = time.monotonic() + 60.0
-            while True:
-                try:
-                    watcher.wait_for(wanted, 0.25)
-                    break
-                except BusTimeoutError as err:
-                    if child.poll() is not None:
-                        raise DeviceError(
-                            f"the simulated rig (rig up) exited with status {child.returncode}; "
-                            "see its error above"
-                        ) from err
-                    if time.monotonic() > deadline:
-                        raise DeviceError(f"the simulated rig did not come up: {err}") from err
+                say(f"collect: {_whose(session, keys, cfg)}")
+            else:
+                devices = ", ".join(sorted(cfg.devices))
+                say(f"collect: starting the simulated rig ({devices}) in a child process")
+                cmd = [sys.executable, "-m", "rig.cli", "up", "--seed", str(seed), "--stop-with-stdin"]
+                if cfg.source is not None:
+                    cmd += ["--rig", str(cfg.source)]
+                env = dict(os.environ)
+                env[STARTED_BY_ENV] = f"rig collect pid {os.getpid()} on {socket.gethostname()}"
+                env[STARTED_BY_PID_ENV] = str(os.getpid())
+                child = subprocess.Popen(cmd, stdin=subprocess.PIPE, start_new_session=True, env=env)
+                deadline = time.monotonic() + 60.0
+                while True:
+                    try:
+                        watcher.wait_for(wanted, 0.25)
+                        break
+                    except BusTimeoutError as err:
+                        if child.poll() is not None:
+                            raise DeviceError(
+                                f"the simulated rig (rig up) exited with status {child.returncode}; "
+                                "see its error above"
+                            ) from err
+                        if time.monotonic() > deadline:
+                            raise DeviceError(f"the simulated rig did not come up: {err}") from err
         yield watcher
     finally:
         watcher.close()
         if child is not None:
+            if child.stdin is not None:
+                with contextlib.suppress(OSError):
+                    child.stdin.close()  # the child stops at the end of its stdin
             child.send_signal(signal.SIGTERM)
             try:
                 child.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 child.kill()
                 child.wait()
+
+
+def _whose(session, keys: bus.Keys, cfg: RigConfig) -> str:
+    """Whose the running devices are: the processes that serve them, and a warning for an orphan (a sim
+    rig whose starting collect is gone: it is still seeded by that run)."""
+    owners = bus.device_owners(session, keys, timeout_s=2.0)
+    if not owners:
+        return f"using the devices of rig {cfg.rig.name!r} that are already running (they did not say whose)"
+    text = (
+        f"using the devices of rig {cfg.rig.name!r} that are already running: {bus.describe_owners(owners)}"
+    )
+    here = socket.gethostname()
+    for info in {(i.hostname, i.pid, i.started_by_pid): i for i in owners.values()}.values():
+        if info.started_by_pid and info.hostname == here and not _pid_alive(info.started_by_pid):
+            text += (
+                f"; NOTE: pid {info.pid} was started by {info.started_by}, which is gone: an orphan of an "
+                f"earlier run, seeded by it; stop it (kill {info.pid}) to get fresh devices"
+            )
+    return text
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def command_rig(cfg: RigConfig, session, description: str) -> Iterator[str]:
+    """Hold the commanding role of the rig for the ``with`` block: declare this process's commander token,
+    then claim the role at the arm node. Another process holding it is a :class:`DeviceError` naming it,
+    raised before anything moves. The role ends with the token (the block's end, or this process's end)."""
+    keys = bus.Keys(cfg.rig.name)
+    arm = next((n for n, d in cfg.devices.items() if d.kind == "arm"), None)  # type: ignore[attr-defined]
+    if arm is None:
+        yield ""
+        return
+    token_key = keys.commander(uuid.uuid4().hex)
+    token = session.liveliness().declare_token(token_key)
+    try:
+        try:
+            reply = bus.call(
+                session,
+                keys.command(arm, bus.CLAIM_COMMAND),
+                m.ClaimRequest(holder=description, token=token_key),
+                10.0,
+            )
+        except BusTimeoutError as err:
+            raise DeviceError(
+                f"the {arm} node does not answer the claim ({keys.command(arm, bus.CLAIM_COMMAND)}): it may "
+                "run an older rig; update it so that only one process commands the rig"
+            ) from err
+        if not reply.ok:
+            raise DeviceError(f"refused before anything moved: {reply.message}")
+        yield token_key
+    finally:
+        token.undeclare()
 
 
 # --- nominal scans --------------------------------------------------------------------------------
@@ -191,7 +275,10 @@ def collect(
             signal.SIGINT, lambda *_: (stop.set(), say("collect: stopping after this step (Ctrl-C)"))
         )
     try:
-        with reach_devices(cfg, session, seed, say) as watcher:
+        with (
+            reach_devices(cfg, session, seed, say) as watcher,
+            command_rig(cfg, session, _description(protocol_name, object_id)),
+        ):
             client = RigClient(session, cfg)
             monitor = SafetyMonitor(client)
             run = _Run(cfg, client, monitor, watcher, seed, out, stop, progress, say)
@@ -221,6 +308,14 @@ def collect(
             signal.signal(signal.SIGINT, previous)
         session.close()
     return result
+
+
+def _description(protocol: str, object_id: str) -> str:
+    started = time.strftime("%Y-%m-%d %H:%M:%S")
+    return (
+        f"rig collect (pid {os.getpid()} on host {socket.gethostname()}, --protocol {protocol} --object "
+        f"{object_id}, since {started})"
+    )
 
 
 def _check_resume(resume: Path, protocol: Protocol, object_id: str) -> tuple[Path, int]:
@@ -339,6 +434,12 @@ def _run_session(
                 bar.set_postfix_str(f"ep {_episode} step {step} {note} | {rates(recorder.live())}")
                 if vanished:
                     raise DeviceError(f"device {', '.join(sorted(set(vanished)))} vanished mid-episode")
+                doubled = recorder.live().multiple_publishers
+                if doubled:
+                    raise DeviceError(
+                        f"a second publisher on {', '.join(doubled)}: another process publishes this rig's "
+                        "streams (another rig's devices on the same keys?), so the episode would mix them"
+                    )
                 if stop.is_set():
                     raise Interrupted("interrupted by SIGINT")
 

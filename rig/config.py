@@ -41,6 +41,8 @@ from rig.errors import ConfigError
 from rig.messages import quaternion_to_matrix, rpy_to_matrix
 
 CONFIG_SCHEMA_VERSION = 1
+#: Key segments of rig/<rig>/... that the bus uses itself (rig.bus.RESERVED_NAMES), plus the sim node's.
+_RESERVED_DEVICE_NAMES = ("alive", "commander", "sim")
 _NAME_RE = r"^[a-z][a-z0-9_-]{0,62}$"
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 
@@ -432,6 +434,13 @@ class RigConfig(_Model):
 
     @model_validator(mode="after")
     def _references(self) -> RigConfig:
+        for name in self.devices:
+            if name in _RESERVED_DEVICE_NAMES:
+                raise _FieldError(
+                    ("devices", name),
+                    f"{name!r} cannot be a device name: rig/<rig>/{name}/... is the bus's own "
+                    f"(reserved: {', '.join(_RESERVED_DEVICE_NAMES)})",
+                )
         for name, dev in self.devices.items():
             if dev.host not in self.hosts:
                 raise _FieldError(

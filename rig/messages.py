@@ -27,6 +27,8 @@ TriggerRequest         take one scan
 MountRequest           sim only: which tool is in the gripper, table or wok
 SequencesRequest       the stop handshake: ask a node for its streams' last sequence numbers
 StreamSequences        its answer: per stream key the last sequence number published
+ClaimRequest           claim the commanding role of a rig at its arm node (one commander per rig)
+OwnerRequest           which process serves a device?  ProcessInfo: its answer
 CommandReply           the answer to any request: ok / refused / error / timeout, what happened
 StepRecord             the per-step record the trainer consumes
 SimTruth               sim only: ground-truth deformed surface, contact set, contact line, wrench
@@ -49,14 +51,17 @@ __all__ = [
     "STEP_FLAG_WRENCH_UNDERFILLED",
     "ArmState",
     "BiasRequest",
+    "ClaimRequest",
     "CommandReply",
     "Header",
     "MountRequest",
     "MoveRequest",
+    "OwnerRequest",
     "Point",
     "PointCloud2",
     "PointField",
     "Pose",
+    "ProcessInfo",
     "Quaternion",
     "SequencesRequest",
     "SimTruth",
@@ -432,6 +437,52 @@ class StreamSequences:
     request_id: u32 = 0
     stamp: Time = field(default_factory=Time)
     streams: list[StreamSequence] = field(default_factory=list)
+
+
+@message("rig_msgs/msg/ClaimRequest", version=1)
+@dataclass(slots=True)
+class ClaimRequest:
+    """Claim the commanding role of a rig at its arm node (one commander per rig).
+
+    ``holder`` describes the claimant for error messages (``rig collect (pid 123 on ws, ...)``); ``token``
+    is the key of the liveliness token the claimant holds while it commands (``rig/<rig>/commander/...``):
+    the claim ends when that token disappears (the process ended or died)."""
+
+    request_id: u32 = 0
+    holder: str = ""
+    token: str = ""
+
+
+@message("rig_msgs/msg/OwnerRequest", version=1)
+@dataclass(slots=True)
+class OwnerRequest:
+    """Ask a device node which process serves it (answered with :class:`ProcessInfo`)."""
+
+    request_id: u32 = 0
+
+
+@message("rig_msgs/msg/ProcessInfo", version=1)
+@dataclass(slots=True)
+class ProcessInfo:
+    """Which process serves a device: its host name, pid, command line and start time, the rig host it runs
+    as, and who started it (``started_by``/``started_by_pid``: e.g. the ``rig collect`` that started its
+    simulated rig; empty when started by hand)."""
+
+    request_id: u32 = 0
+    hostname: str = ""
+    pid: u32 = 0
+    command: str = ""
+    rig_host: str = ""
+    started: Time = field(default_factory=Time)
+    started_by: str = ""
+    started_by_pid: u32 = 0
+
+    def describe(self) -> str:
+        """E.g. ``rig up (pid 4321 on host ws, since 2026-01-01 12:00:00, started by rig collect pid 43)``."""
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(self.started.to_ns() / 1e9))
+        who = f", started by {self.started_by}" if self.started_by else ""
+        what = self.command or "a device host"
+        return f"{what} (pid {self.pid} on host {self.hostname}, since {since}{who})"
 
 
 @message("rig_msgs/msg/BiasRequest", version=1)

@@ -198,6 +198,9 @@ class StreamStats:
     lost_before_samples: int = 0
     lost_before_total: int = 0
     status_faults: int = 0
+    #: The distinct publishers seen (``RawMessage.source``): more than one is a second process publishing
+    #: on this stream (flag ``multiple_publishers``), e.g. another rig's devices on the same keys.
+    publishers: list[str] = field(default_factory=list)
 
     def observe(self, seq: int, log_ns: int, pub_ns: int) -> None:
         if self.received == 0:
@@ -252,6 +255,7 @@ class EpisodeStats:
     (the stop handshake timed out; see ``tail_missing``), ``out_of_order``, ``unknown_schema``,
     ``schema_changed`` (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``),
     ``rejected_messages`` (derived messages or metadata the writer refused; see ``problems``),
+    ``multiple_publishers`` (a bus stream came from more than one publisher: see its ``publishers``),
     ``wrench_underfilled`` (steps whose wrench window held too few samples; ``step_flags`` counts the steps
     per ``StepRecord`` flag), ``refused_messages`` (bus messages the bus layer refused, e.g. a bad envelope;
     ``refused`` counts them per topic, ``problems`` says why), ``write_error``. ``max_lag_s`` is the longest
@@ -694,6 +698,16 @@ class EpisodeWriter:
             if msg_type is None:
                 self._flag("unknown_schema")
         cid = self._channel(topic, msg_type, raw.schema, "bus", raw.key)
+        source = raw.source
+        if source and source not in st.publishers:
+            st.publishers.append(source)
+            if len(st.publishers) > 1:
+                self._flag("multiple_publishers")
+                if len(self.stats.problems) < 20:
+                    self.stats.problems.append(
+                        f"{topic}: a second publisher ({source}) besides {st.publishers[0]}: another process "
+                        "publishes this stream (another rig's devices on the same keys?)"
+                    )
         st.observe(raw.sequence, raw.recv_time_ns, raw.device_time_ns)
         payload = raw.payload
         if msg_type is WrenchSample and len(payload) >= 24:
@@ -968,13 +982,15 @@ _STOP = object()
 @dataclass(frozen=True)
 class LiveStats:
     """A snapshot for a progress display: per topic (received, missing), queue backlog, episode index,
-    messages discarded outside episodes, and when it was taken (``time.monotonic()``)."""
+    messages discarded outside episodes, when it was taken (``time.monotonic()``), and the topics of the
+    open episode that more than one publisher feeds (``multiple_publishers``)."""
 
     episode: int | None
     streams: dict[str, tuple[int, int]]
     backlog: int
     idle_discarded: int
     time_s: float = 0.0
+    multiple_publishers: tuple[str, ...] = ()
 
 
 class Recorder:
@@ -1366,12 +1382,14 @@ class Recorder:
     def _snapshot(self) -> None:
         w = self._writer
         streams = {} if w is None else {t: (s.received, s.missing) for t, s in w.stats.streams.items()}
+        multi = () if w is None else tuple(t for t, s in w.stats.streams.items() if len(s.publishers) > 1)
         self._live = LiveStats(
             None if w is None else w.index,
             streams,
             self._queue.qsize(),
             self._idle_discarded,
             time.monotonic(),
+            multi,
         )
 
 

@@ -438,6 +438,8 @@ class ChannelSummary:
     missing: int | None = None
     bytes: int | None = None
     lost_before_samples: int | None = None
+    #: Distinct publishers the recorder saw on a bus stream (None when not known).
+    publishers: int | None = None
 
 
 @dataclass
@@ -604,6 +606,7 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
                 st.missing,
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
+                len(st.publishers) or None,
             )
         else:
             first, last = ranges.get(ch.id, [0, 0])
@@ -779,6 +782,8 @@ def format_info(report: InfoReport) -> str:
                     extra += f", gaps {c.missing}"
                 if c.lost_before_samples:
                     extra += f", sensor-lost samples {c.lost_before_samples}"
+                if c.publishers and c.publishers > 1:
+                    extra += f", {c.publishers} PUBLISHERS"
                 if c.bytes is not None:
                     extra += f", {_fmt_size(c.bytes)}"
                 rate = _fmt_rate(c.rate_hz)

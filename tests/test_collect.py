@@ -314,6 +314,89 @@ def test_sigkill_then_resume(nominal_dir: Path, tmp_path: Path) -> None:
     assert episode_state(session / "episode_0002.mcap") == "complete"
 
 
+def _proc_gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie waiting for its reaper counts as ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == pid:
+                out.append(int(d.name))
+    return out
+
+
+def test_the_sim_rig_of_a_killed_collect_ends_with_it(nominal_dir: Path, tmp_path: Path) -> None:
+    """kill -9 of `rig collect`: its `rig up` child (which watches a pipe from collect) ends too, so the
+    next collect starts devices of its own instead of silently using the dead run's."""
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg = sim_config(tmp_path)
+    p = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "3", "--steps", "2",
+             "--out", str(out))  # fmt: skip
+    child = None
+    try:
+        session = _wait_file(out, "*_spatula_table_*")
+        _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
+        (child,) = _children(p.pid)
+        os.kill(p.pid, signal.SIGKILL)  # the parent only: the child runs in a session of its own
+        p.wait()
+        deadline = time.monotonic() + 60  # generous: only a child that never ends fails this
+        while not _proc_gone(child) and time.monotonic() < deadline:
+            time.sleep(0.1)  # another process's end: polled, there is no event to await
+        assert _proc_gone(child), f"rig up (pid {child}) outlived its collect (pid {p.pid})"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        if child is not None and not _proc_gone(child):
+            os.kill(child, signal.SIGKILL)
+    said: list[str] = []
+    res = collect("spatula_table", rig=cfg, episodes=1, steps=1, out=out, progress=False, say=said.append)
+    assert any("starting the simulated rig" in line for line in said), said
+    assert not res.aborted
+
+
+def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tmp_path: Path) -> None:
+    """Two `rig collect` processes on one rig: the second finds the first's devices, says whose they are,
+    and is refused at the arm's claim with the first named; the first's episodes complete untouched."""
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg = sim_config(tmp_path)
+    first = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "2", "--steps",
+                 "3", "--out", str(out))  # fmt: skip
+    try:
+        session = _wait_file(out, "*_spatula_table_*")
+        _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
+        other_out = tmp_path / "second"
+        second = subprocess.run(
+            [sys.executable, "-m", "rig.cli", "collect", "--protocol", "spatula_table", "--rig", str(cfg),
+             "--episodes", "1", "--steps", "3", "--out", str(other_out)],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        output, _ = first.communicate(timeout=600)
+    finally:
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+    assert second.returncode == 2, second.stderr
+    assert f"already commanded by rig collect (pid {first.pid} on host" in second.stderr, second.stderr
+    assert "refused before anything moved" in second.stderr and "Traceback" not in second.stderr
+    assert f"started by rig collect pid {first.pid}" in second.stdout, "it said whose the devices are"
+    assert not other_out.exists() or not list(other_out.rglob("episode_*.mcap")), "it recorded nothing"
+    assert first.returncode == 0, output
+    for f in sorted(session.glob("episode_*.mcap")):
+        assert episode_state(f) == "complete", f
+        end = read_episode(f).meta("episode_end")
+        assert "multiple_publishers" not in end["flags"] and "out_of_order" not in end["flags"], end["flags"]
+
+
 def test_a_device_that_vanishes_mid_episode(nominal_dir: Path, tmp_path: Path) -> None:
     out = with_nominal(nominal_dir, tmp_path)
     cfg = sim_config(tmp_path)
@@ -345,6 +428,9 @@ def test_a_device_that_vanishes_mid_episode(nominal_dir: Path, tmp_path: Path) -
         os.killpg(up.pid, signal.SIGKILL) if up.poll() is None else None
     assert p.returncode == 2
     assert "vanished" in output or "device" in output
+    # devices it did not start: collect said whose they are
+    assert "using the devices of rig 'sim' that are already running" in output, output
+    assert f"rig up --rig {cfg} --seed 0 (pid {up.pid} on host" in output, output
     assert episode_state(f) == "aborted", "the episode file is closed and intact"
     assert len(list(iter_steps(f))) >= 1
 

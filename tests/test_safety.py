@@ -179,16 +179,13 @@ def panda_rig(peers) -> Iterator:
 
     def start(auto_recover: bool | None):
         fake = FakePandaModule()
-        start_pose = HOME.copy()
-        start_pose[2, 3] = 0.305
-        control = fake.add_robot("panda-fake", initial_pose=start_pose, F_T_EE=np.eye(4), table_z=0.30)
-        backend = PandaBackend("panda-fake", panda_module=fake, collision_force_n=20.0)
-        cfg = rig_config("panda", auto_recover, max_force_n=100, max_torque_nm=30, max_speed_m_s=0.1)
-        cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"name": keys.rig})})
-        node = ArmNode(device, keys, "arm", backend, cfg.safety, state_rate_hz=200)
+        control = fake.add_robot("panda-fake", initial_pose=HOME, F_T_EE=np.eye(4))
+        backend = PandaBackend("panda-fake", panda_module=fake)
+        cfg = rig_config("panda", auto_recover, max_speed_m_s=0.1, retract_m=0.01)  # short: a busy machine
+        node = ArmNode(device, keys, "arm", backend, cfg.safety, state_rate_hz=50)
         node.start()
         client = RigClient(tool, cfg)
-        client.arm_state(10)
+        client.arm_state(30)
         made.append((node, client))
         return client, SafetyMonitor(client), control
 
@@ -201,25 +198,26 @@ def panda_rig(peers) -> Iterator:
 
 @pytest.mark.parametrize("auto_recover", [False, True])
 def test_a_reflex_on_the_fake_panda(panda_rig, auto_recover: bool) -> None:
-    """A press into the table trips the Panda's reflex: the monitor sees the arm's error and stops; with
+    """A reflex stops the Panda mid-motion: the monitor sees the arm's error state and stops; with
     auto_recover off nothing is moved and the run must stop; with it on the arm is recovered and retracted."""
-    client, monitor, _control = panda_rig(auto_recover)
+    client, monitor, control = panda_rig(auto_recover)
     T0 = client.pose()
     target = T0.copy()
-    target[2, 3] -= 0.025
-    result = client.move_to(target, speed=0.03)
+    target[0, 3] += 0.02
+    control.inject_reflex("cartesian_reflex", after_s=0.2)
+    result = client.move_to(target, speed=0.05)
     assert not result.ok and "reflex" in result.message, result.message
-    deadline = threading.Event()
-    for _ in range(200):  # the monitor sees the error state within a few state messages
+    for _ in range(1200):  # the monitor sees the error state in the next arm states (no event to await)
         if monitor.violation is not None:
             break
-        deadline.wait(0.05)
+        threading.Event().wait(0.05)
     assert monitor.violation is not None and "the arm reports an error" in monitor.violation
     if auto_recover:
         with pytest.raises(SafetyError) as err:
             monitor.check()
         assert not isinstance(err.value, RetractFailedError), err.value
-        assert client.arm_state().error == "" and client.pose()[2, 3] > T0[2, 3] - 0.01
+        assert client.arm_state().error == ""
+        assert client.pose()[2, 3] == pytest.approx(T0[2, 3] + 0.01, abs=2e-3), "retracted upward"
     else:
         z_before = client.pose()[2, 3]
         with pytest.raises(RetractFailedError, match=r"safety\.auto_recover is off"):

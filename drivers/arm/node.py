@@ -5,12 +5,18 @@ asks for more than the rig's speed limits, that travels farther than ``safety.ma
 that would tilt the tool axis (the wrist's z axis) more than ``safety.max_tilt_rad`` from its orientation
 when the node started, is refused with a clear message and nothing moves. Only one motion runs at a time;
 ``stop`` aborts it at once.
+
+One commander per rig: ``claim`` grants the commanding role to one process at a time (``rig collect``
+claims it before anything moves); the role lasts as long as that process's liveliness token under
+``rig/<rig>/commander/`` exists, so it ends when the process ends or dies. A second claim while it is held is
+refused with the holder's description.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
@@ -41,7 +47,10 @@ class ArmNode(DeviceNode):
         "move": m.MoveRequest,
         "stop": m.StopRequest,
         "recover": m.StopRequest,
+        bus.CLAIM_COMMAND: m.ClaimRequest,
     }
+    #: A claimant whose liveliness token has not been seen this long after its claim is taken for dead.
+    CLAIM_GRACE_S: ClassVar[float] = 5.0
 
     def __init__(
         self,
@@ -60,12 +69,73 @@ class ArmNode(DeviceNode):
         self._abort = threading.Event()
         #: The wrist orientation when the node started: the reference of the tilt limit.
         self.start_orientation: np.ndarray | None = None
+        # one commander per rig: who holds the role, and which commander tokens are alive
+        self._claim_lock = threading.Lock()
+        self._holder: _Claim | None = None
+        self._commanders: set[str] = set()
+        self._commander_sub: zenoh.Subscriber | None = None
 
     def _connected(self) -> None:
         self.start_orientation = self.arm.read_state().T_base_wrist[:3, :3].copy()
+        self._commander_sub = self.session.liveliness().declare_subscriber(
+            self.keys.all_commanders, self._on_commander_token, history=True
+        )
 
     def _handlers(self) -> dict:
-        return {"move": self._on_move, "stop": self._on_stop, "recover": self._on_recover}
+        return {
+            "move": self._on_move,
+            "stop": self._on_stop,
+            "recover": self._on_recover,
+            bus.CLAIM_COMMAND: self._on_claim,
+        }
+
+    # --- one commander per rig --------------------------------------------------------------------------
+    @property
+    def holder(self) -> str | None:
+        """Who holds the commanding role now (the claimant's description), or None."""
+        with self._claim_lock:
+            return None if self._holder is None else self._holder.holder
+
+    def _on_commander_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._claim_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._commanders.add(key)
+                if self._holder is not None and self._holder.token == key:
+                    self._holder.seen = True
+            else:
+                self._commanders.discard(key)
+                if self._holder is not None and self._holder.token == key:
+                    self._holder = None  # the commander ended (or died): the role is free
+
+    def _on_claim(self, req: m.ClaimRequest) -> m.CommandReply:
+        """Grant the commanding role unless another live process holds it. The claim lasts as long as the
+        claimant's liveliness token ``req.token`` (under ``rig/<rig>/commander/``) exists."""
+        if not req.token.startswith(self.keys.all_commanders[:-1]):
+            return bus.reply(
+                req.request_id, "REFUSED", f"a claim needs a token under {self.keys.all_commanders}"
+            )
+        now = time.monotonic()
+        with self._claim_lock:
+            h = self._holder
+            if h is not None and h.token != req.token:
+                alive = h.token in self._commanders
+                pending = not h.seen and now - h.since < self.CLAIM_GRACE_S
+                if alive or pending:
+                    return bus.reply(
+                        req.request_id,
+                        "REFUSED",
+                        f"rig {self.keys.rig!r} is already commanded by {h.holder}: one commander at a time; "
+                        "wait for it to finish or stop it",
+                    )
+            self._holder = _Claim(req.token, req.holder, now, seen=req.token in self._commanders)
+        return bus.reply(req.request_id, "OK", f"{req.holder} commands rig {self.keys.rig!r}")
+
+    def close(self) -> None:
+        sub, self._commander_sub = self._commander_sub, None
+        super().close()
+        if sub is not None:
+            sub.undeclare()
 
     def check_move(self, current: np.ndarray, target: np.ndarray, req: m.MoveRequest) -> str | None:
         """Why a move must be refused, or None."""
@@ -169,6 +239,14 @@ class ArmNode(DeviceNode):
                 self.stopping.wait(delay)
             elif delay < -0.1:  # far behind (machine busy): resynchronize instead of bursting
                 next_t = time.monotonic()
+
+
+@dataclass
+class _Claim:
+    token: str
+    holder: str
+    since: float
+    seen: bool
 
 
 def tilt_angle(R_start: np.ndarray, R: np.ndarray) -> float:
