@@ -181,8 +181,9 @@ def command_rig(cfg: RigConfig, session, description: str) -> Iterator[str]:
             )
         except BusTimeoutError as err:
             raise DeviceError(
-                f"the {arm} node does not answer the claim ({keys.command(arm, bus.CLAIM_COMMAND)}): it may "
-                "run an older rig; update it so that only one process commands the rig"
+                f"the {arm} node did not answer the claim ({keys.command(arm, bus.CLAIM_COMMAND)}) in 10 s: "
+                "an older rig up without claims (update it, so that one process commands the rig), or a "
+                "node too busy to answer; nothing was moved"
             ) from err
         if not reply.ok:
             raise DeviceError(f"refused before anything moved: {reply.message}")
