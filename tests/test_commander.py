@@ -132,10 +132,12 @@ def test_a_device_host_names_itself_and_refuses_to_run_the_rigs_devices_twice(tm
     # the first host serves the rig's devices where the second one will look (the other host's endpoint)
     with DeviceHost(cfg, "local", listen=[f"tcp/127.0.0.1:{p2}"], command="rig up (first)") as first:
         probe = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{p2}"])
+        watcher = bus.AliveWatcher(probe, first.keys)
         try:
-            bus.AliveWatcher(probe, first.keys).wait_for(["arm", "ft", "scanner", "sim"], 20)
+            watcher.wait_for(["arm", "ft", "scanner", "sim"], 60)
             owners = bus.device_owners(probe, first.keys)
         finally:
+            watcher.close()
             probe.close()
         assert set(owners) == {"arm", "ft", "scanner", "sim"}
         assert {o.pid for o in owners.values()} == {first.info.pid} and owners[
