@@ -5,6 +5,10 @@ Keys (``<rig>`` is ``rig.name`` from the config)::
     rig/<rig>/<device>/<stream>     data streams, e.g. rig/sim/ft/wrench, rig/sim/arm/state
     rig/<rig>/<device>/<command>    command queryables, e.g. rig/sim/arm/move, rig/sim/ft/bias
     rig/<rig>/alive/<device>        liveliness tokens, one per running device node
+    rig/<rig>/<device>/sequences    every node: its streams' last sequence numbers (the stop handshake)
+    rig/<rig>/<device>/owner        every node of a device host: which process serves it (ProcessInfo)
+    rig/<rig>/<arm>/claim           the arm node: claim the commanding role (one commander per rig)
+    rig/<rig>/commander/<id>        liveliness token of the process that holds the commanding role
 
 Sessions are peers with multicast and gossip scouting off: a process finds the others only through the
 endpoints the config lists. A device host (``rig up --host NAME``) listens on its host's endpoints and
@@ -22,7 +26,9 @@ losing samples.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import os
 import struct
 import threading
@@ -37,9 +43,26 @@ import zenoh
 from rig.cdr import decode, encode, schema_of
 from rig.config import RigConfig
 from rig.errors import BusError, BusTimeoutError, MessageError
-from rig.messages import REPLY_CODES, CommandReply
+from rig.messages import (
+    REPLY_CODES,
+    CommandReply,
+    OwnerRequest,
+    ProcessInfo,
+    SequencesRequest,
+    StreamSequence,
+    StreamSequences,
+    Time,
+)
 
 ENVELOPE = struct.Struct("<QQ")
+#: Every device node serves ``rig/<rig>/<device>/sequences``: its streams' last sequence numbers.
+SEQUENCES_COMMAND = "sequences"
+#: Every device host serves ``rig/<rig>/<device>/owner`` for its devices: which process serves them.
+OWNER_COMMAND = "owner"
+#: The arm node serves ``rig/<rig>/<arm>/claim``: the commanding role of the rig (one commander at a time).
+CLAIM_COMMAND = "claim"
+#: Key segments that are not device names (``rig/<rig>/alive/...``, ``rig/<rig>/commander/...``).
+RESERVED_NAMES = ("alive", "commander")
 _LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
 
@@ -58,6 +81,14 @@ class Keys:
 
     def alive(self, device: str) -> str:
         return f"{self.prefix}/alive/{device}"
+
+    def commander(self, token_id: str) -> str:
+        """The liveliness token of a process holding the commanding role."""
+        return f"{self.prefix}/commander/{token_id}"
+
+    @property
+    def all_commanders(self) -> str:
+        return f"{self.prefix}/commander/*"
 
     @property
     def all_alive(self) -> str:
@@ -204,6 +235,9 @@ class RawMessage:
     sequence: int
     device_time_ns: int
     recv_time_ns: int
+    #: The publishing entity (``<zenoh id>/<entity id>``) when the publisher said (rig's publishers do), or
+    #: "": two sources on one stream are two publishers (another rig's devices on the same keys).
+    source: str = ""
 
     def decode(self, msg_type: type) -> Any:
         expected = schema_of(msg_type).zenoh_schema
@@ -241,6 +275,8 @@ class StreamPublisher:
         else:
             kwargs["congestion_control"] = zenoh.CongestionControl.DROP
         self._pub = session.declare_publisher(key, **kwargs)
+        self._id = self._pub.id  # names this publisher in every sample (SourceInfo), so a second is seen
+        self.source = f"{self._id.zid}/{self._id.eid}"
         self._closed = False
 
     def publish(self, msg: Any, device_time_ns: int | None = None) -> int:
@@ -248,6 +284,12 @@ class StreamPublisher:
         if not isinstance(msg, self.msg_type):
             raise MessageError(f"{self.key} publishes {self.msg_type.__name__}, got {type(msg).__name__}")
         return self.publish_bytes(encode(msg), device_time_ns)
+
+    @property
+    def last_sequence(self) -> int:
+        """The sequence number of the last message this publisher has handed to Zenoh (0: none yet)."""
+        with self._lock:
+            return self.sequence
 
     def publish_bytes(self, payload: bytes, device_time_ns: int | None = None) -> int:
         """Publish already-encoded CDR bytes of this stream's type; returns the sequence number."""
@@ -257,7 +299,9 @@ class StreamPublisher:
             self.sequence += 1
             seq = self.sequence
             stamp = time.time_ns() if device_time_ns is None else device_time_ns
-            self._pub.put(payload, attachment=ENVELOPE.pack(seq, stamp))
+            self._pub.put(
+                payload, attachment=ENVELOPE.pack(seq, stamp), source_info=zenoh.SourceInfo(self._id, seq)
+            )
         return seq
 
     def close(self) -> None:
@@ -277,6 +321,8 @@ def raw_message(sample: zenoh.Sample) -> RawMessage:
         seq, stamp = ENVELOPE.unpack(raw_att)
     else:
         seq, stamp = 0, recv
+    si = sample.source_info
+    source = "" if si is None else f"{si.source_id.zid}/{si.source_id.eid}"
     return RawMessage(
         str(sample.key_expr),
         sample.payload.to_bytes(),
@@ -284,16 +330,42 @@ def raw_message(sample: zenoh.Sample) -> RawMessage:
         seq,
         stamp,
         recv,
+        source,
     )
 
 
-def subscribe(session: zenoh.Session, key: str, callback: Callable[[RawMessage], None]) -> zenoh.Subscriber:
+#: Called with (key, reason, receive time ns) for a message :func:`subscribe` refused.
+RefusedCallback = Callable[[str, str, int], None]
+
+
+def _log_refused(key: str, reason: str, recv_ns: int) -> None:
+    logging.getLogger("rig.bus").warning("refused a message on %s: %s", key, reason)
+
+
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    callback: Callable[[RawMessage], None],
+    *,
+    on_refused: RefusedCallback | None = None,
+) -> zenoh.Subscriber:
     """Subscribe to ``key`` (may contain wildcards). ``callback`` runs on a Zenoh thread: keep it short
-    (enqueue, don't do I/O). Exceptions in the callback are printed, never lost silently."""
+    (enqueue, don't do I/O).
+
+    A message the bus layer refuses (its attachment is not a rig envelope) never reaches ``callback``: it
+    goes to ``on_refused(key, reason, recv_ns)`` (the recorder counts them per episode), by default a
+    one-line warning on the ``rig.bus`` logger. Exceptions in the callback itself are printed with their
+    traceback, never lost silently."""
+    refused = on_refused or _log_refused
 
     def handler(sample: zenoh.Sample) -> None:
         try:
-            callback(raw_message(sample))
+            raw = raw_message(sample)
+        except MessageError as err:  # a bad envelope: counted by whoever cares, never a traceback
+            refused(str(sample.key_expr), str(err), time.time_ns())
+            return
+        try:
+            callback(raw)
         except Exception as err:  # a callback must not kill Zenoh's thread; report it
             import traceback
 
@@ -338,6 +410,111 @@ def serve_command(
     return session.declare_queryable(key, on_query)
 
 
+def serve_sequences(
+    session: zenoh.Session, keys: Keys, device: str, publishers: Iterable[StreamPublisher]
+) -> zenoh.Queryable:
+    """Serve the stop handshake of one device node: ``rig/<rig>/<device>/sequences`` answers a
+    :class:`SequencesRequest` with every publisher's key and last sequence number."""
+    key = keys.command(device, SEQUENCES_COMMAND)
+    pubs = list(publishers)
+    encoding = _encoding_for(StreamSequences)
+
+    def on_query(query: zenoh.Query) -> None:
+        request_id = 0
+        if query.payload is not None:
+            try:
+                request_id = decode(SequencesRequest, query.payload.to_bytes()).request_id
+            except MessageError:
+                request_id = 0
+        now = time.time_ns()
+        answer = StreamSequences(
+            request_id,
+            Time.from_ns(now),
+            [StreamSequence(p.key, p.last_sequence) for p in pubs],
+        )
+        query.reply(key, encode(answer), encoding=encoding)
+        query.drop()
+
+    return session.declare_queryable(key, on_query)
+
+
+def serve_owner(session: zenoh.Session, keys: Keys, device: str, info: ProcessInfo) -> zenoh.Queryable:
+    """Serve ``rig/<rig>/<device>/owner``: which process serves ``device`` (answers an OwnerRequest)."""
+    key = keys.command(device, OWNER_COMMAND)
+    encoding = _encoding_for(ProcessInfo)
+
+    def on_query(query: zenoh.Query) -> None:
+        request_id = 0
+        if query.payload is not None:
+            try:
+                request_id = decode(OwnerRequest, query.payload.to_bytes()).request_id
+            except MessageError:
+                request_id = 0
+        answer = dataclasses.replace(info, request_id=request_id)
+        query.reply(key, encode(answer), encoding=encoding)
+        query.drop()
+
+    return session.declare_queryable(key, on_query)
+
+
+def device_owners(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, ProcessInfo]:
+    """Which process serves each device of the rig that answers (``{device: ProcessInfo}``)."""
+    out: dict[str, ProcessInfo] = {}
+    replies = session.get(
+        keys.command("*", OWNER_COMMAND),
+        payload=encode(OwnerRequest(next_request_id())),
+        encoding=_encoding_for(OwnerRequest),
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+    )
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            info = decode(ProcessInfo, r.ok.payload.to_bytes())
+        except MessageError:
+            continue
+        device = str(r.ok.key_expr)[len(keys.prefix) + 1 :].split("/", 1)[0]
+        out[device] = info
+    return out
+
+
+def describe_owners(owners: dict[str, ProcessInfo]) -> str:
+    """``arm, ft, scanner, sim: rig up (pid 4321 on host ws, ...)``, one entry per process."""
+    by_process: dict[tuple[str, int, int], list[str]] = {}
+    infos: dict[tuple[str, int, int], ProcessInfo] = {}
+    for device, info in sorted(owners.items()):
+        k = (info.hostname, info.pid, info.started.to_ns())
+        by_process.setdefault(k, []).append(device)
+        infos[k] = info
+    return "; ".join(f"{', '.join(devs)}: {infos[k].describe()}" for k, devs in by_process.items())
+
+
+def last_sequences(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, int]:
+    """The stop handshake's first half: ask every device node of the rig (one wildcard query) for the last
+    sequence number each of its streams published. Returns ``{bus key: sequence}``; a node that does not
+    answer within ``timeout_s`` (gone, or a device host of an older rig) is simply absent."""
+    request = SequencesRequest(next_request_id())
+    out: dict[str, int] = {}
+    replies = session.get(
+        keys.command("*", SEQUENCES_COMMAND),
+        payload=encode(request),
+        encoding=_encoding_for(SequencesRequest),
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+    )
+    for r in replies:
+        if r.ok is None:
+            continue
+        try:
+            answer = decode(StreamSequences, r.ok.payload.to_bytes())
+        except MessageError:
+            continue
+        for st in answer.streams:
+            out[st.key] = max(out.get(st.key, 0), int(st.sequence))
+    return out
+
+
 _request_ids = iter(range(1, 2**32))
 _request_lock = threading.Lock()
 
@@ -361,7 +538,12 @@ def call(session: zenoh.Session, key: str, request: Any, timeout_s: float = 5.0)
     for r in replies:
         if r.ok is not None:
             return decode(CommandReply, r.ok.payload.to_bytes())
-        raise BusError(f"{key}: the device answered with an error: {r.err.payload.to_string()}")
+        text = r.err.payload.to_string()
+        if text == "Timeout":  # Zenoh's own reply when the queryable did not answer within the timeout
+            raise BusTimeoutError(
+                f"{key}: the device did not answer within {timeout_s:g} s (it is up, but busy or stuck)"
+            )
+        raise BusError(f"{key}: the device answered with an error: {text}")
     raise BusTimeoutError(f"{key}: no reply within {timeout_s:g} s; is the device up? (`rig devices`)")
 
 

@@ -18,6 +18,8 @@ Use :func:`load_config` (a path or None for the default) and :func:`default_conf
 from __future__ import annotations
 
 import difflib
+import ipaddress
+import math
 import os
 import re
 from collections.abc import Callable, Iterable
@@ -41,6 +43,8 @@ from rig.errors import ConfigError
 from rig.messages import quaternion_to_matrix, rpy_to_matrix
 
 CONFIG_SCHEMA_VERSION = 1
+#: Key segments of rig/<rig>/... that the bus uses itself (rig.bus.RESERVED_NAMES), plus the sim node's.
+_RESERVED_DEVICE_NAMES = ("alive", "commander", "sim")
 _NAME_RE = r"^[a-z][a-z0-9_-]{0,62}$"
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 
@@ -114,8 +118,10 @@ class TlsConfig(_Model):
 
     @field_validator("root_ca", "certificate", "private_key")
     @classmethod
-    def _exists(cls, v: Path | None, info: ValidationInfo) -> Path | None:
-        return None if v is None else _existing_file(v, info)
+    def _resolve(cls, v: Path | None, info: ValidationInfo) -> Path | None:
+        # relative to the config file; that the files exist is checked by RigConfig, which knows the hosts
+        # and can say how to make the certificates
+        return None if v is None else _resolved_path(v, info)
 
     @model_validator(mode="after")
     def _both_or_neither(self) -> TlsConfig:
@@ -145,6 +151,9 @@ class ZenohConfig(_Model):
     shm_pool_mib: int = Field(256, ge=16, le=4096)
     tls: TlsConfig | None = None
     access_control: AccessControlConfig | None = None
+    #: Accept listening on a network address (not loopback) without TLS. Off: such a config is refused,
+    #: since any computer on that network could join the bus and command the arm (docs/lab_network.md).
+    insecure: bool = False
 
     @model_validator(mode="after")
     def _acl_needs_tls(self) -> ZenohConfig:
@@ -152,6 +161,8 @@ class ZenohConfig(_Model):
             raise ValueError(
                 "access_control identifies hosts by their TLS certificate: configure zenoh.tls too"
             )
+        if self.insecure and self.tls is not None:
+            raise ValueError("insecure: true is for a network without TLS; remove it (zenoh.tls is set)")
         return self
 
 
@@ -298,15 +309,37 @@ class WorkspaceConfig(_Model):
 
 
 class SafetyConfig(_Model):
-    """Limits enforced in code on every motion: a violation stops the motion and retracts."""
+    """Limits enforced in code on every motion: a violation stops the motion and retracts.
+
+    The arm node refuses (nothing moves) a move whose target leaves ``workspace``, that asks for more than
+    the speed limits, whose translation is longer than ``max_step_m``, or that would tilt the tool axis
+    (the wrist's z axis) more than ``max_tilt_rad`` from its orientation when the node started.
+    ``auto_recover``: after a violation leaves the arm in error (a reflex), recover it automatically before
+    retracting; None means on for the simulated arm and off for a real one, where an operator should look
+    first (the run then stops with the reason).
+    """
 
     workspace: WorkspaceConfig
     max_force_n: float = Field(gt=0, le=150)
     max_torque_nm: float = Field(gt=0, le=30)
     max_speed_m_s: float = Field(gt=0, le=1.0)
     max_angular_speed_rad_s: float = Field(gt=0, le=3.0)
+    #: Longest translation of one move (m): the protocols' longest single move is about 0.3 m.
+    max_step_m: float = Field(0.4, gt=0, le=1.0)
+    #: Largest tilt of the tool axis from its start orientation (rad): the nominal scan's views go to 1.2.
+    max_tilt_rad: float = Field(1.4, gt=0, le=math.pi)
     retract_m: float = Field(0.05, gt=0, le=0.3)
     on_violation: Literal["continue", "exit"] = "continue"
+    auto_recover: bool | None = None
+
+    @model_validator(mode="after")
+    def _retract_is_a_legal_move(self) -> SafetyConfig:
+        if self.retract_m > self.max_step_m:
+            raise ValueError(
+                f"retract_m ({self.retract_m:g} m) is longer than max_step_m ({self.max_step_m:g} m): "
+                "the arm node would refuse the retract after a violation"
+            )
+        return self
 
 
 class RigInfo(_Model):
@@ -352,7 +385,64 @@ class RigConfig(_Model):
         return out
 
     @model_validator(mode="after")
+    def _secure_network(self) -> RigConfig:
+        """A listen endpoint on the network needs TLS (or ``zenoh.insecure``); TLS needs tls/ endpoints and
+        its files. Every error says how to make the certificates."""
+        z = self.zenoh
+        if z.tls is not None:
+            for field_name in ("root_ca", "certificate", "private_key"):
+                path = getattr(z.tls, field_name)
+                if path is not None and not path.is_file():
+                    raise _FieldError(
+                        ("zenoh", "tls", field_name),
+                        f"file {str(path)!r} does not exist. {self._certs_hint(path.parent)}",
+                    )
+        for name, host in self.hosts.items():
+            for i, ep in enumerate(host.listen):
+                proto = ep.partition("/")[0]
+                loc = ("hosts", name, "listen", i)
+                if z.tls is None and proto in ("tls", "quic"):
+                    raise _FieldError(
+                        loc, f"{ep} needs certificates, and zenoh.tls is not set. {self._certs_hint()}"
+                    )
+                if z.tls is not None and proto != "tls":
+                    raise _FieldError(
+                        loc,
+                        f"{ep}: with zenoh.tls every endpoint is tls/<address>:<port> (plain {proto} is "
+                        f"switched off), e.g. {_as_tls(ep)}",
+                    )
+                if z.tls is None and not z.insecure and not endpoint_is_loopback(ep):
+                    raise _FieldError(
+                        loc,
+                        f"{ep} listens on the network without TLS, so any computer there could join the "
+                        f"bus and command the arm. {self._certs_hint()} On a network you trust, set "
+                        "zenoh.insecure: true instead.",
+                    )
+        return self
+
+    def _certs_hint(self, out: Path | None = None) -> str:
+        """How to make this rig's certificates: ``rig bus certs`` with every host and its addresses."""
+        hosts = []
+        for name, host in self.hosts.items():
+            addrs = sorted({a for ep in host.listen if (a := endpoint_address(ep)) is not None})
+            hosts.append(f"--host {host.certificate_name or name}" + (f":{','.join(addrs)}" if addrs else ""))
+        where = _display_path(out) if out is not None else "certs"
+        setup = (
+            ""
+            if out is not None
+            else f", then set zenoh.tls.root_ca: {where}/ca.pem and use tls/ endpoints (docs/lab_network.md)"
+        )
+        return f"Make the certificates with `rig bus certs --out {where} {' '.join(hosts)}`{setup}."
+
+    @model_validator(mode="after")
     def _references(self) -> RigConfig:
+        for name in self.devices:
+            if name in _RESERVED_DEVICE_NAMES:
+                raise _FieldError(
+                    ("devices", name),
+                    f"{name!r} cannot be a device name: rig/<rig>/{name}/... is the bus's own "
+                    f"(reserved: {', '.join(_RESERVED_DEVICE_NAMES)})",
+                )
         for name, dev in self.devices.items():
             if dev.host not in self.hosts:
                 raise _FieldError(
@@ -412,6 +502,14 @@ class RigConfig(_Model):
                 f"unknown object {object_id!r}; the rig {self.rig.name!r} knows: "
                 f"{', '.join(sorted(self.objects))}"
             ) from None
+
+    @property
+    def auto_recover(self) -> bool:
+        """``safety.auto_recover``, or when not set: True for a simulated arm, False for a real one."""
+        if self.safety.auto_recover is not None:
+            return self.safety.auto_recover
+        arms = self.devices_of("arm")
+        return bool(arms) and all(d.backend == "sim" for d in arms.values())  # type: ignore[attr-defined]
 
     @property
     def is_simulated(self) -> bool:
@@ -475,12 +573,54 @@ class _FieldError(ValueError):
         return cls(prefix + tuple(first["loc"]), _describe(first, err))
 
 
-def _existing_file(v: Path, info: ValidationInfo) -> Path:
+def _resolved_path(v: Path, info: ValidationInfo) -> Path:
     base = (info.context or {}).get("base_dir")
-    path = v if v.is_absolute() or base is None else Path(base) / v
+    return v if v.is_absolute() or base is None else Path(base) / v
+
+
+def _existing_file(v: Path, info: ValidationInfo) -> Path:
+    path = _resolved_path(v, info)
     if not path.is_file():
         raise ValueError(f"file {str(path)!r} does not exist")
     return path
+
+
+def _display_path(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
+
+
+def endpoint_address(endpoint: str) -> str | None:
+    """The host part of a Zenoh endpoint (``tcp/192.168.10.2:7447`` -> ``192.168.10.2``, brackets of an
+    IPv6 address removed), or None for one without an address (``unixsock-stream/...``)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto == "unixsock-stream" or not rest:
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
+def endpoint_is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint is reachable from this computer only: a loopback address, ``localhost``
+    or a Unix socket. ``0.0.0.0``/``[::]`` (every interface) and host names are not."""
+    if endpoint.partition("/")[0] == "unixsock-stream":
+        return True
+    host = endpoint_address(endpoint)
+    if host is None:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _as_tls(endpoint: str) -> str:
+    return "tls/" + endpoint.partition("/")[2]
 
 
 def _describe(e: dict, err: ValidationError | None = None) -> str:
@@ -628,9 +768,13 @@ def describe(cfg: RigConfig) -> str:
     ws = cfg.safety.workspace
     lines.append(
         f"  safety: workspace {ws.min} .. {ws.max} m, max force {cfg.safety.max_force_n} N, "
-        f"max torque {cfg.safety.max_torque_nm} N*m, max speed {cfg.safety.max_speed_m_s} m/s"
+        f"max torque {cfg.safety.max_torque_nm} N*m, max speed {cfg.safety.max_speed_m_s} m/s, "
+        f"max step {cfg.safety.max_step_m} m, max tilt {cfg.safety.max_tilt_rad} rad, automatic recovery "
+        f"after a reflex {'on' if cfg.auto_recover else 'off'}"
     )
     security = "mutual TLS" if cfg.zenoh.tls else "no TLS"
+    if cfg.zenoh.insecure:
+        security += " (zenoh.insecure: the network is trusted)"
     if cfg.zenoh.access_control and cfg.zenoh.access_control.enabled:
         security += f", arm commands only from {', '.join(cfg.zenoh.access_control.command_hosts)}"
     lines.append(

@@ -25,6 +25,10 @@ StopRequest            stop the arm now
 BiasRequest            zero the F/T sensor
 TriggerRequest         take one scan
 MountRequest           sim only: which tool is in the gripper, table or wok
+SequencesRequest       the stop handshake: ask a node for its streams' last sequence numbers
+StreamSequences        its answer: per stream key the last sequence number published
+ClaimRequest           claim the commanding role of a rig at its arm node (one commander per rig)
+OwnerRequest           which process serves a device?  ProcessInfo: its answer
 CommandReply           the answer to any request: ok / refused / error / timeout, what happened
 StepRecord             the per-step record the trainer consumes
 SimTruth               sim only: ground-truth deformed surface, contact set, contact line, wrench
@@ -44,20 +48,27 @@ from rig.cdr import boolean, decode, encode, f64, i32, message, schema_of, u8, u
 from rig.errors import MessageError
 
 __all__ = [
+    "STEP_FLAG_WRENCH_UNDERFILLED",
     "ArmState",
     "BiasRequest",
+    "ClaimRequest",
     "CommandReply",
     "Header",
     "MountRequest",
     "MoveRequest",
+    "OwnerRequest",
     "Point",
     "PointCloud2",
     "PointField",
     "Pose",
+    "ProcessInfo",
     "Quaternion",
+    "SequencesRequest",
     "SimTruth",
     "StepRecord",
     "StopRequest",
+    "StreamSequence",
+    "StreamSequences",
     "TFMessage",
     "Time",
     "Transform",
@@ -401,6 +412,79 @@ class StopRequest:
     reason: str = ""
 
 
+@message("rig_msgs/msg/SequencesRequest", version=1)
+@dataclass(slots=True)
+class SequencesRequest:
+    """Ask a device node for the last sequence number each of its streams published (the stop handshake)."""
+
+    request_id: u32 = 0
+
+
+@message("rig_msgs/msg/StreamSequence", version=1)
+@dataclass(slots=True)
+class StreamSequence:
+    """One stream's full bus key and the envelope sequence number of its last published message (0: none)."""
+
+    key: str = ""
+    sequence: u64 = 0
+
+
+@message("rig_msgs/msg/StreamSequences", version=1)
+@dataclass(slots=True)
+class StreamSequences:
+    """A device node's answer to :class:`SequencesRequest`: every stream it publishes, and when it looked."""
+
+    request_id: u32 = 0
+    stamp: Time = field(default_factory=Time)
+    streams: list[StreamSequence] = field(default_factory=list)
+
+
+@message("rig_msgs/msg/ClaimRequest", version=1)
+@dataclass(slots=True)
+class ClaimRequest:
+    """Claim the commanding role of a rig at its arm node (one commander per rig).
+
+    ``holder`` describes the claimant for error messages (``rig collect (pid 123 on ws, ...)``); ``token``
+    is the key of the liveliness token the claimant holds while it commands (``rig/<rig>/commander/...``):
+    the claim ends when that token disappears (the process ended or died)."""
+
+    request_id: u32 = 0
+    holder: str = ""
+    token: str = ""
+
+
+@message("rig_msgs/msg/OwnerRequest", version=1)
+@dataclass(slots=True)
+class OwnerRequest:
+    """Ask a device node which process serves it (answered with :class:`ProcessInfo`)."""
+
+    request_id: u32 = 0
+
+
+@message("rig_msgs/msg/ProcessInfo", version=1)
+@dataclass(slots=True)
+class ProcessInfo:
+    """Which process serves a device: its host name, pid, command line and start time, the rig host it runs
+    as, and who started it (``started_by``/``started_by_pid``: e.g. the ``rig collect`` that started its
+    simulated rig; empty when started by hand)."""
+
+    request_id: u32 = 0
+    hostname: str = ""
+    pid: u32 = 0
+    command: str = ""
+    rig_host: str = ""
+    started: Time = field(default_factory=Time)
+    started_by: str = ""
+    started_by_pid: u32 = 0
+
+    def describe(self) -> str:
+        """E.g. ``rig up (pid 4321 on host ws, since 2026-01-01 12:00:00, started by rig collect pid 43)``."""
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(self.started.to_ns() / 1e9))
+        who = f", started by {self.started_by}" if self.started_by else ""
+        what = self.command or "a device host"
+        return f"{what} (pid {self.pid} on host {self.hostname}, since {since}{who})"
+
+
 @message("rig_msgs/msg/BiasRequest", version=1)
 @dataclass(slots=True)
 class BiasRequest:
@@ -448,6 +532,11 @@ class MountRequest:
     surface: str = "table"
 
 
+#: ``StepRecord.flags`` entry of a step whose wrench window held fewer than 80 % of the samples the F/T
+#: sensor's rate implies (``rig.processing.UNDERFILLED_FRACTION``); the dataset leaves such steps out.
+STEP_FLAG_WRENCH_UNDERFILLED = "wrench_underfilled"
+
+
 @message("rig_msgs/msg/StepRecord", version=1)
 @dataclass(slots=True)
 class StepRecord:
@@ -455,9 +544,11 @@ class StepRecord:
 
     ``wrist_pose`` is p_t (base frame) when the scan was taken; ``action_commanded``/``action_executed`` are
     a_t (translation m then rotation rad, base frame; 6 values for tools, 3 for the chain's end point);
-    ``wrench`` is the mean over ``[window_start, window_end]`` of ``wrench_samples`` raw samples (sensor
-    frame); ``cloud`` is the segmented partial cloud in the wrist frame (metres); the normalized cloud is
-    ``(p - norm_offset) * norm_scale`` (one scale/offset per object, from its nominal scan).
+    ``wrench`` is the mean of the ``wrench_samples`` raw samples whose device time ``t`` lies in the
+    half-open window ``window_start <= t < window_end`` (sensor frame); ``cloud`` is the segmented partial
+    cloud in the wrist frame (metres); the normalized cloud is ``(p - norm_offset) * norm_scale`` (one
+    scale/offset per object, from its nominal scan); ``flags`` holds comma-separated notes, among them
+    :data:`STEP_FLAG_WRENCH_UNDERFILLED`.
     """
 
     header: Header = field(default_factory=Header)

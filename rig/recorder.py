@@ -100,7 +100,7 @@ from rig.contract import (  # the on-disk names (re-exported: rig.recorder.TOPIC
     episode_files,
 )
 from rig.errors import RecordingError
-from rig.messages import StepRecord, TFMessage, TransformStamped, WrenchSample
+from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED, StepRecord, TFMessage, TransformStamped, WrenchSample
 
 DEFAULT_CHUNK_SIZE = 1 << 20
 DEFAULT_FLUSH_INTERVAL_S = 0.1
@@ -191,6 +191,9 @@ class StreamStats:
     lost_before_samples: int = 0
     lost_before_total: int = 0
     status_faults: int = 0
+    #: The distinct publishers seen (``RawMessage.source``): more than one is a second process publishing
+    #: on this stream (flag ``multiple_publishers``), e.g. another rig's devices on the same keys.
+    publishers: list[str] = field(default_factory=list)
 
     def observe(self, seq: int, log_ns: int, pub_ns: int) -> None:
         if self.received == 0:
@@ -245,7 +248,11 @@ class EpisodeStats:
     (the stop handshake timed out; see ``tail_missing``), ``out_of_order``, ``unknown_schema``,
     ``schema_changed`` (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``),
     ``rejected_messages`` (derived messages or metadata the writer refused; see ``problems``),
-    ``write_error``. ``max_lag_s`` is the longest a bus message waited between its arrival and its write
+    ``multiple_publishers`` (a bus stream came from more than one publisher: see its ``publishers``),
+    ``wrench_underfilled`` (steps whose wrench window held too few samples; ``step_flags`` counts the steps
+    per ``StepRecord`` flag), ``refused_messages`` (bus messages the bus layer refused, e.g. a bad envelope;
+    ``refused`` counts them per topic, ``problems`` says why), ``write_error``. ``max_lag_s`` is the longest
+    a bus message waited between its arrival and its write
     (with ``max_backlog``, the queue's peak length): a SIGKILL loses at most about that plus the flush
     interval.
     """
@@ -265,6 +272,10 @@ class EpisodeStats:
     max_lag_s: float = 0.0
     error: str = ""
     problems: list[str] = field(default_factory=list)
+    step_flags: dict[str, int] = field(default_factory=dict)
+    refused: dict[str, int] = field(default_factory=dict)
+    #: The stop handshake: per topic the last sequence number its publisher sent (what the writer waited for).
+    expected_last: dict[str, int] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -680,6 +691,16 @@ class EpisodeWriter:
             if msg_type is None:
                 self._flag("unknown_schema")
         cid = self._channel(topic, msg_type, raw.schema, "bus", raw.key)
+        source = raw.source
+        if source and source not in st.publishers:
+            st.publishers.append(source)
+            if len(st.publishers) > 1:
+                self._flag("multiple_publishers")
+                if len(self.stats.problems) < 20:
+                    self.stats.problems.append(
+                        f"{topic}: a second publisher ({source}) besides {st.publishers[0]}: another process "
+                        "publishes this stream (another rig's devices on the same keys?)"
+                    )
         st.observe(raw.sequence, raw.recv_time_ns, raw.device_time_ns)
         payload = raw.payload
         if msg_type is WrenchSample and len(payload) >= 24:
@@ -708,7 +729,8 @@ class EpisodeWriter:
         """Encode and write a derived message (a step record, frames, ...).
 
         ``log_time_ns`` defaults to now, ``publish_time_ns`` to the message's ``header.stamp`` (else the log
-        time), ``sequence`` to a per-topic counter 1, 2, ...
+        time), ``sequence`` to a per-topic counter 1, 2, ... A ``StepRecord``'s flags are counted
+        (``stats.step_flags``).
         """
         self.write_encoded(
             topic,
@@ -718,6 +740,22 @@ class EpisodeWriter:
             publish_time_ns=publish_time_ns if publish_time_ns is not None else _stamp_of(msg),
             sequence=sequence,
         )
+        if isinstance(msg, StepRecord):
+            self.note_step_flags(msg.flags)
+
+    def note_step_flags(self, flags: str) -> None:
+        """Count a written step's comma-separated ``StepRecord.flags`` (``stats.step_flags``)."""
+        for f in flags.split(","):
+            if f := f.strip():
+                self.stats.step_flags[f] = self.stats.step_flags.get(f, 0) + 1
+
+    def note_refused(self, key: str, reason: str) -> None:
+        """Count a bus message the bus layer refused (e.g. a bad envelope) on ``key``'s topic."""
+        topic = topic_for_key(key)
+        self.stats.refused[topic] = self.stats.refused.get(topic, 0) + 1
+        if len(self.stats.problems) < 20:
+            self.stats.problems.append(f"refused on {topic}: {reason}")
+        self._flag("refused_messages")
 
     def write_encoded(
         self,
@@ -812,6 +850,8 @@ class EpisodeWriter:
                 self._flag("out_of_order")
         if self.stats.tail_missing:
             self._flag("tail_lost")
+        if self.stats.step_flags.get(STEP_FLAG_WRENCH_UNDERFILLED):
+            self._flag("wrench_underfilled")
 
     def close(self, status: str = STATUS_COMPLETE, reason: str = "") -> EpisodeStats:
         """Write ``episode_end``, the summary and the footer; fsync; close. A second call returns the stats.
@@ -848,9 +888,12 @@ class EpisodeWriter:
             "streams": json.dumps({t: st.to_dict() for t, st in s.streams.items()}, sort_keys=True),
             "derived": json.dumps(s.derived, sort_keys=True),
             "tail_missing": json.dumps(s.tail_missing, sort_keys=True),
+            "expected_last": json.dumps(s.expected_last, sort_keys=True),
             "max_backlog": str(s.max_backlog),
             "max_lag_s": f"{s.max_lag_s:.3f}",
             "problems": json.dumps(s.problems),
+            "step_flags": json.dumps(s.step_flags, sort_keys=True),
+            "refused": json.dumps(s.refused, sort_keys=True),
         }
         try:
             self._writer.add_metadata(META_EPISODE_END, end)
@@ -911,6 +954,13 @@ class _Derived:
     log_ns: int
     pub_ns: int | None
     seq: int | None
+    step_flags: str = ""
+
+
+@dataclass
+class _Refused:
+    key: str
+    reason: str
 
 
 @dataclass
@@ -925,13 +975,15 @@ _STOP = object()
 @dataclass(frozen=True)
 class LiveStats:
     """A snapshot for a progress display: per topic (received, missing), queue backlog, episode index,
-    messages discarded outside episodes, and when it was taken (``time.monotonic()``)."""
+    messages discarded outside episodes, when it was taken (``time.monotonic()``), and the topics of the
+    open episode that more than one publisher feeds (``multiple_publishers``)."""
 
     episode: int | None
     streams: dict[str, tuple[int, int]]
     backlog: int
     idle_discarded: int
     time_s: float = 0.0
+    multiple_publishers: tuple[str, ...] = ()
 
 
 class Recorder:
@@ -986,6 +1038,7 @@ class Recorder:
         self._open_index: int | None = None  # the caller's view
         self._last_seen: dict[str, int] = {}
         self._idle_discarded = 0
+        self._idle_refused = 0
         self._live = LiveStats(None, {}, 0, 0, time.monotonic())
         self._seen_cond = threading.Condition()
         self._watchers = 0
@@ -996,7 +1049,12 @@ class Recorder:
         self._thread.start()
         self._derived_types: dict[str, type] = {}
         try:
-            self._sub = subscribe(session, key_expr or keys.everything, self._queue.put)
+            self._sub = subscribe(
+                session,
+                key_expr or keys.everything,
+                self._queue.put,
+                on_refused=lambda key, reason, _ns: self._queue.put(_Refused(key, reason)),
+            )
         except Exception:
             self._queue.put(_STOP)
             self._thread.join(5)
@@ -1062,7 +1120,8 @@ class Recorder:
         publish_time_ns: int | None = None,
         sequence: int | None = None,
     ) -> None:
-        """Record any derived message on ``topic`` (encoded here, written by the writer thread)."""
+        """Record any derived message on ``topic`` (encoded here, written by the writer thread). A
+        ``StepRecord``'s flags are counted in the episode's ``step_flags``."""
         self._check_episode("add a message")
         known = self._derived_types.setdefault(topic, type(msg))
         if known is not type(msg):
@@ -1072,7 +1131,8 @@ class Recorder:
         payload = encode(msg)
         log = time.time_ns() if log_time_ns is None else int(log_time_ns)
         pub = publish_time_ns if publish_time_ns is not None else _stamp_of(msg)
-        self._queue.put(_Derived(topic, type(msg), payload, log, pub, sequence))
+        flags = msg.flags if isinstance(msg, StepRecord) else ""
+        self._queue.put(_Derived(topic, type(msg), payload, log, pub, sequence, flags))
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """A metadata record in the open episode (e.g. the protocol's normalization)."""
@@ -1249,6 +1309,8 @@ class Recorder:
                     publish_time_ns=item.pub_ns,
                     sequence=item.seq,
                 )
+                if item.step_flags:
+                    w.note_step_flags(item.step_flags)
         except RecordingError as err:
             self._rejected(w, err)
         backlog = self._queue.qsize()
@@ -1278,6 +1340,11 @@ class Recorder:
                     self._rejected(self._writer, err)
         elif isinstance(item, _Close):
             self._pending_close = item
+        elif isinstance(item, _Refused):
+            if self._writer is not None and not self._writer.closed:
+                self._writer.note_refused(item.key, item.reason)
+            else:
+                self._idle_refused += 1
 
     def _tail_seen(self, pending: _Close) -> bool:
         return all(self._last_seen.get(k, 0) >= v for k, v in pending.expected.items())
@@ -1291,6 +1358,7 @@ class Recorder:
             pending.done.set()
             return
         for k, v in pending.expected.items():
+            w.stats.expected_last[topic_for_key(k)] = v
             seen = self._last_seen.get(k, 0)
             if seen < v:
                 w.stats.tail_missing[topic_for_key(k)] = v - seen
@@ -1307,12 +1375,14 @@ class Recorder:
     def _snapshot(self) -> None:
         w = self._writer
         streams = {} if w is None else {t: (s.received, s.missing) for t, s in w.stats.streams.items()}
+        multi = () if w is None else tuple(t for t, s in w.stats.streams.items() if len(s.publishers) > 1)
         self._live = LiveStats(
             None if w is None else w.index,
             streams,
             self._queue.qsize(),
             self._idle_discarded,
             time.monotonic(),
+            multi,
         )
 
 

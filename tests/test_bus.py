@@ -47,6 +47,7 @@ def test_multi_host_connects_to_the_other_hosts() -> None:
         "camera-pc": {"listen": ["tcp/10.1.0.3:7447"]},
         "ws": {"listen": ["tcp/10.1.0.4:7447"]},
     }
+    raw["zenoh"] = {"insecure": True}  # plain TCP on a network: refused unless the config says so
     cfg = parse_config(raw)
     conf = bus.session_config(cfg, "camera-pc")
     assert conf["listen"]["endpoints"] == ["tcp/10.1.0.3:7447"]
@@ -209,3 +210,50 @@ def test_port_in_use_is_a_clear_error(rig_config) -> None:
 
 def test_free_port_helper_gives_distinct_ports() -> None:
     assert free_port() > 0
+
+
+def test_the_stop_handshake_reports_each_streams_last_sequence(peers) -> None:
+    device, tool, keys = peers
+    ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
+    arm = bus.StreamPublisher(device, keys.stream("arm", "state"), m.ArmState)
+    handles = [
+        bus.serve_sequences(device, keys, "ft", [ft]),
+        bus.serve_sequences(device, keys, "arm", [arm]),
+    ]
+    try:
+        for _ in range(17):
+            ft.publish(m.WrenchSample())
+        for _ in range(3):
+            arm.publish(m.ArmState())
+        assert bus.last_sequences(tool, keys, timeout_s=5.0) == {ft.key: 17, arm.key: 3}
+        ft.publish(m.WrenchSample())
+        assert bus.last_sequences(tool, keys, timeout_s=5.0)[ft.key] == 18
+        other = bus.Keys("another-rig")
+        assert bus.last_sequences(tool, other, timeout_s=0.5) == {}, "only this rig's nodes answer"
+    finally:
+        for h in handles:
+            h.undeclare()
+
+
+def test_a_command_answered_too_late_is_a_timeout(peers) -> None:
+    """Zenoh ends a query whose queryable does not answer in time with an error reply "Timeout": that is a
+    BusTimeoutError (callers treat it as a device timeout), not an error the device answered with."""
+    device, tool, keys = peers
+    release = threading.Event()
+
+    def slow(req: m.StopRequest) -> m.CommandReply:
+        release.wait(10)
+        return bus.reply(req.request_id)
+
+    q = bus.serve_command(device, keys.command("arm", "stop"), m.StopRequest, slow)
+    querier = tool.declare_querier(keys.command("arm", "stop"))
+    deadline = time.monotonic() + 10
+    while not querier.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)  # until the tool knows the queryable (no event to await in zenoh-python)
+    querier.undeclare()
+    try:
+        with pytest.raises(bus.BusTimeoutError, match=r"did not answer within 0\.3 s"):
+            bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 0.3)
+    finally:
+        release.set()
+        q.undeclare()

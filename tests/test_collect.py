@@ -6,6 +6,7 @@ minutes on two cores: they are marked slow and run in CI with `make test`.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -92,6 +93,56 @@ def test_spatula_table_two_episodes_read_back(nominal_dir: Path, tmp_path: Path)
             assert s.in_contact, f"contact lost at step {s.step}"
 
 
+def test_every_published_sequence_is_recorded_or_counted(
+    nominal_dir: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The stop handshake: at the end of an episode collect asks every device node, over the bus, for its
+    streams' last sequence numbers and the recorder writes until it has seen them. Every sequence number a
+    device published from the episode's first message up to that stop is in the file, or counted lost (a
+    gap, or the tail the handshake never saw), in episode_end and in `rig info`."""
+    from drivers.host import DeviceHost
+    from rig import bus
+    from rig.config import load_config
+    from rig.recording import format_info, info
+
+    answered: dict[str, int] = {}
+    plain = bus.StreamPublisher.last_sequence
+
+    def spied(self) -> int:  # what the device nodes answer the handshake with (the devices run in-process)
+        seq = plain.fget(self)  # type: ignore[attr-defined]
+        answered[self.key] = seq
+        return seq
+
+    monkeypatch.setattr(bus.StreamPublisher, "last_sequence", property(spied))
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg_path = sim_config(tmp_path)
+    with DeviceHost(load_config(cfg_path), seed=0):
+        res = collect("spatula_table", rig=cfg_path, episodes=1, steps=2, out=out, progress=False, say=quiet)
+    (ep,) = res.episodes
+    assert not ep["aborted"], ep
+    assert answered, "collect asked the device nodes for their last sequence numbers"
+    f = Path(ep["file"])
+    end = read_episode(f).meta("episode_end")
+    streams = json.loads(end["streams"])
+    expected = json.loads(end["expected_last"])
+    tail = json.loads(end["tail_missing"])
+    assert expected == {f"/{k.split('/', 2)[2]}": v for k, v in answered.items()}
+    assert {"/ft/wrench", "/arm/state", "/scanner/cloud", "/sim/truth"} <= set(expected)
+    seqs: dict[str, set[int]] = {}
+    for msg in read_episode(f).messages(list(expected)):
+        seqs.setdefault(msg.topic, set()).add(msg.sequence)
+    for topic, last in expected.items():
+        first = streams[topic]["first_sequence"]
+        absent = set(range(first, last + 1)) - seqs.get(topic, set())
+        counted = streams[topic]["missing"] + tail.get(topic, 0)
+        assert len(absent) <= counted, f"{topic}: {sorted(absent)[:10]} neither recorded nor counted lost"
+        assert max(seqs[topic]) >= last or tail.get(topic), f"{topic}: tail not recorded and not counted"
+    text = format_info(info(f))
+    for topic, n in tail.items():
+        assert f"{topic} {n}" in text
+    assert ("lost at the stop" in text) == bool(tail)
+
+
 def test_same_seed_same_actions(nominal_dir: Path, tmp_path: Path) -> None:
     out = with_nominal(nominal_dir, tmp_path)
     cfg = sim_config(tmp_path)
@@ -127,6 +178,42 @@ def test_force_limit_aborts_and_retracts(nominal_dir: Path, tmp_path: Path) -> N
     t_trip = next(t for t, fn in forces if fn > 3.0)
     z_trip = min(z for t, z in zs if abs(t - t_trip) < 50_000_000)
     assert zs[-1][1] >= z_trip + 0.04, "the arm retracted upward after the violation"
+
+
+def test_a_refused_retract_stops_the_run(nominal_dir: Path, tmp_path: Path, monkeypatch) -> None:
+    """After a violation the retract is refused: the episode is closed as aborted with both reasons and the
+    run stops (no next episode, even with safety.on_violation: continue), raising RetractFailedError."""
+    import threading as _threading
+
+    from rig.client import RigClient
+    from rig.errors import RetractFailedError
+
+    real_move = RigClient.move_to
+
+    def move_to(self, T, *args, **kwargs):
+        if _threading.current_thread().name == "safety-retract":
+            return m.CommandReply(code=m.CommandReply.REFUSED, message="refused by the test")
+        return real_move(self, T, *args, **kwargs)
+
+    monkeypatch.setattr(RigClient, "move_to", move_to)
+    out = with_nominal(nominal_dir, tmp_path)
+    with pytest.raises(RetractFailedError) as err:
+        collect(
+            "spatula_table",
+            rig=sim_config(tmp_path, max_force_n=3.0, on_violation="continue"),
+            episodes=2,
+            steps=2,
+            out=out,
+            progress=False,
+            say=quiet,
+        )
+    msg = str(err.value)
+    assert "episode 0 aborted" in msg and "the run stops" in msg
+    assert "force" in msg and "the retract of 0.05 m was refused or failed: refused by the test" in msg
+    (session,) = out.glob("*_spatula_table_*")
+    assert episode_state(session / "episode_0000.mcap") == "aborted"
+    assert "refused by the test" in read_episode(session / "episode_0000.mcap").meta("episode_end")["reason"]
+    assert not (session / "episode_0001.mcap").exists(), "no further episode after an unsafe stop"
 
 
 def _cli(*args: str, **kw) -> subprocess.Popen:
@@ -227,6 +314,89 @@ def test_sigkill_then_resume(nominal_dir: Path, tmp_path: Path) -> None:
     assert episode_state(session / "episode_0002.mcap") == "complete"
 
 
+def _proc_gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie waiting for its reaper counts as ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid == pid:
+                out.append(int(d.name))
+    return out
+
+
+def test_the_sim_rig_of_a_killed_collect_ends_with_it(nominal_dir: Path, tmp_path: Path) -> None:
+    """kill -9 of `rig collect`: its `rig up` child (which watches a pipe from collect) ends too, so the
+    next collect starts devices of its own instead of silently using the dead run's."""
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg = sim_config(tmp_path)
+    p = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "3", "--steps", "2",
+             "--out", str(out))  # fmt: skip
+    child = None
+    try:
+        session = _wait_file(out, "*_spatula_table_*")
+        _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
+        (child,) = _children(p.pid)
+        os.kill(p.pid, signal.SIGKILL)  # the parent only: the child runs in a session of its own
+        p.wait()
+        deadline = time.monotonic() + 60  # generous: only a child that never ends fails this
+        while not _proc_gone(child) and time.monotonic() < deadline:
+            time.sleep(0.1)  # another process's end: polled, there is no event to await
+        assert _proc_gone(child), f"rig up (pid {child}) outlived its collect (pid {p.pid})"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        if child is not None and not _proc_gone(child):
+            os.kill(child, signal.SIGKILL)
+    said: list[str] = []
+    res = collect("spatula_table", rig=cfg, episodes=1, steps=1, out=out, progress=False, say=said.append)
+    assert any("starting the simulated rig" in line for line in said), said
+    assert not res.aborted
+
+
+def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tmp_path: Path) -> None:
+    """Two `rig collect` processes on one rig: the second finds the first's devices, says whose they are,
+    and is refused at the arm's claim with the first named; the first's episodes complete untouched."""
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg = sim_config(tmp_path)
+    first = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "2", "--steps",
+                 "3", "--out", str(out))  # fmt: skip
+    try:
+        session = _wait_file(out, "*_spatula_table_*")
+        _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
+        other_out = tmp_path / "second"
+        second = subprocess.run(
+            [sys.executable, "-m", "rig.cli", "collect", "--protocol", "spatula_table", "--rig", str(cfg),
+             "--episodes", "1", "--steps", "3", "--out", str(other_out)],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        output, _ = first.communicate(timeout=600)
+    finally:
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+    assert second.returncode == 2, second.stderr
+    assert f"already commanded by rig collect (pid {first.pid} on host" in second.stderr, second.stderr
+    assert "refused before anything moved" in second.stderr and "Traceback" not in second.stderr
+    assert f"started by rig collect pid {first.pid}" in second.stdout, "it said whose the devices are"
+    assert not other_out.exists() or not list(other_out.rglob("episode_*.mcap")), "it recorded nothing"
+    assert first.returncode == 0, output
+    for f in sorted(session.glob("episode_*.mcap")):
+        assert episode_state(f) == "complete", f
+        end = read_episode(f).meta("episode_end")
+        assert "multiple_publishers" not in end["flags"] and "out_of_order" not in end["flags"], end["flags"]
+
+
 def test_a_device_that_vanishes_mid_episode(nominal_dir: Path, tmp_path: Path) -> None:
     out = with_nominal(nominal_dir, tmp_path)
     cfg = sim_config(tmp_path)
@@ -258,6 +428,9 @@ def test_a_device_that_vanishes_mid_episode(nominal_dir: Path, tmp_path: Path) -
         os.killpg(up.pid, signal.SIGKILL) if up.poll() is None else None
     assert p.returncode == 2
     assert "vanished" in output or "device" in output
+    # devices it did not start: collect said whose they are
+    assert "using the devices of rig 'sim' that are already running" in output, output
+    assert f"rig up --rig {cfg} --seed 0 (pid {up.pid} on host" in output, output
     assert episode_state(f) == "aborted", "the episode file is closed and intact"
     assert len(list(iter_steps(f))) >= 1
 

@@ -120,7 +120,9 @@ def test_bike_chain_grid_trains_and_its_random_positions_test(sim_rig: Path, tmp
         )
 
     doc, report, said = _train_and_eval(tmp_path, rec)
-    assert "2 trajectories (1 train, 1 test; 2 by the split the protocol recorded)" in said, said
+    assert "2 trajectories (1 train, 0 validation, 1 test; 2 by the split the protocol recorded)" in said, (
+        said
+    )
     assert set(doc["train"]["bike_chain"]) == _fingerprints(grid.session_dir), "the grid is what it trains on"
     assert set(doc["test"]["bike_chain"]) == _fingerprints(random), "the random positions are its test set"
     assert report["objects"]["bike_chain"]["trajectories"] == {"train": 1, "test": 1, "unseen": 0}
@@ -141,7 +143,7 @@ def test_wok_collects_trains_and_evaluates(sim_rig: Path, tmp_path: Path) -> Non
     assert extra["nominal"]["sha256"] == nominal_sha256(nominal)
 
     doc, report, said = _train_and_eval(tmp_path, rec)
-    assert "2 trajectories (1 train, 1 test)" in said, said
+    assert "2 trajectories (1 train, 0 validation, 1 test)" in said, said
     assert set(doc["train"]["spatula_1"]) | set(doc["test"]["spatula_1"]) == _fingerprints(res.session_dir)
     assert report["objects"]["spatula_1"]["trajectories"] == {"train": 1, "test": 1, "unseen": 0}
     assert report["contact_line_left_out"] == {"wok": 6}, "every wok step, counted"

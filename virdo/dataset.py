@@ -65,6 +65,7 @@ from rig.contract import (
     session_protocol,
 )
 from rig.errors import RecordingError
+from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED
 from virdo.data import ObjectData, StepData, TrainingData, TrajectoryData
 
 CACHE_DIR = ".virdo_cache"
@@ -664,7 +665,8 @@ def build_training_data(
         trajectories: list[list[StepData]] = []
         recorded: list[str | None] = []  # per trajectory: the split its protocol recorded
         scale = offset = None
-        for episode_no, ep in enumerate(contact[obj]):
+        underfilled = 0
+        for ep in contact[obj]:
             steps = []
             for rec in iter_steps(ep):
                 scale, offset = rec.norm_scale, np.asarray(rec.norm_offset, dtype=float)
@@ -674,14 +676,24 @@ def build_training_data(
                         f"{np.round(offset, 6).tolist()}, but the nominal scan the episode names ({scan}) "
                         "has another normalization; the recording is inconsistent (record it again)"
                     )
+                if STEP_FLAG_WRENCH_UNDERFILLED in rec.flags.split(","):
+                    # its wrench is an average of too few samples: leave the step out, and end the
+                    # trajectory there so that no transition spans the gap
+                    underfilled += 1
+                    if steps:
+                        trajectories.append(steps)
+                        recorded.append(recorded_split(ep, by_dir.get(ep.parent)))
+                    steps = []
+                    continue
+                tid = len(trajectories)
                 steps.append(
-                    step_from_record(
-                        rec, oi, episode_no, len(steps), rng, opts.max_cloud_points, cameras.get(ep)
-                    )
+                    step_from_record(rec, oi, tid, len(steps), rng, opts.max_cloud_points, cameras.get(ep))
                 )
             if steps:
                 trajectories.append(steps)
                 recorded.append(recorded_split(ep, by_dir.get(ep.parent)))
+        if underfilled:
+            say(f"dataset: {obj}: left out {underfilled} step(s) flagged {STEP_FLAG_WRENCH_UNDERFILLED}")
         if not trajectories:
             raise RecordingError(f"{root}: object {obj!r}: its episodes hold no steps")
         if scan is not None:
