@@ -23,8 +23,8 @@ Run: ``python bench/fidelity.py [--size small|standard|paper] [--seeds N] [--pre
 
 Sizes (the tools must bend: every one deflects at least 1 mm at 10 N, printed before collecting):
 
-- ``small``: spatula_7 and spatula_8 x 5 trajectories x 10 steps, held-out spatula_9 x 2 x 10 (the CI
-  regression guard, ``tests/test_fidelity.py``);
+- ``small``: spatula_7 x 4 trajectories x 8 steps (2 train, 1 validation, 1 test), held-out spatula_9 x 1 x
+  8, with 2-minute training stages: the CI regression guard (``tests/test_fidelity.py``, about 8 minutes);
 - ``standard``: spatula_2, spatula_4, spatula_7, spatula_8 (3.8, 1.1, 25 and 22 mm at 10 N) x 10
   trajectories x 16 steps (9:1 train/test split, one of the nine held out for validation), held-out
   spatula_9 and spatula_10 (22 and 23 mm) x 3 x 16. spatula_3 (34 mm) is not used: its 0.45 mm steel blade
@@ -42,7 +42,6 @@ import argparse
 import hashlib
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -59,6 +58,9 @@ sys.path.insert(0, str(REPO))
 
 from machine import describe  # noqa: E402  (bench/machine.py)
 
+from virdo.evaluate import METHOD_TITLES as TITLES  # noqa: E402
+from virdo.evaluate import METHODS  # noqa: E402
+
 
 @dataclass(frozen=True)
 class Size:
@@ -72,10 +74,20 @@ class Size:
     #: evaluate at most this many *training* trajectories per object (the test trajectories and the
     #: held-out objects' are always all evaluated)
     train_trajectories: int | None
+    #: ``rig train --config`` overrides of the preset for this size (a smaller time budget for ``small``)
+    train_overrides: tuple[tuple[str, Any], ...] = ()
 
 
 SIZES: dict[str, Size] = {
-    "small": Size(("spatula_7", "spatula_8"), ("spatula_9",), 5, 2, 10, 2),
+    "small": Size(
+        ("spatula_7",),
+        ("spatula_9",),
+        4,
+        1,
+        8,
+        0,
+        (("stage1", {"max_minutes": 2.0}), ("stage2", {"max_minutes": 2.0})),
+    ),
     "standard": Size(
         ("spatula_2", "spatula_4", "spatula_7", "spatula_8"), ("spatula_9", "spatula_10"), 10, 3, 16, 1
     ),
@@ -84,8 +96,6 @@ SIZES: dict[str, Size] = {
     ),
 }
 
-METHODS = ("virdo", "wo_contact", "rigid")
-TITLES = {"virdo": "VIRDO++", "wo_contact": "w/o c_t", "rigid": "rigid"}
 
 #: issue 12's targets on the standard size (normalized units as the paper, 5600 points)
 TARGETS = {
@@ -301,33 +311,66 @@ def ensure_dataset(size_name: str, size: Size, root: Path, say: Any = print) -> 
     return final, seconds
 
 
+def given_dataset(folder: Path, size: Size, say: Any = print) -> Path:
+    """``--dataset``: a complete fidelity dataset recorded before, checked to hold ``size``'s layout."""
+    done = folder / "COMPLETE"
+    if not done.is_file():
+        raise CommandFailed(
+            f"--dataset {folder}: not a complete fidelity dataset (no COMPLETE file); pass a folder "
+            "fidelity-<size>-<key> that an earlier run finished, or leave --dataset out to record one"
+        )
+    recorded = json.loads(done.read_text()).get("size")
+    if recorded != json.loads(json.dumps(asdict(size))):
+        raise CommandFailed(
+            f"--dataset {folder}: recorded for another layout ({recorded}) than this size's "
+            f"({asdict(size)}); pass the --size it was recorded for"
+        )
+    say(f"dataset: {folder} as given (--dataset; its content key was not checked)")
+    return folder
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Training and evaluation
 # ------------------------------------------------------------------------------------------------------------
 
 
 def train_and_eval(
-    data: Path, run: Path, preset: str, seed: int, device: str, size: Size, say: Any = print
+    data: Path,
+    run: Path,
+    preset: str,
+    seed: int,
+    device: str,
+    size: Size,
+    say: Any = print,
+    reuse: bool = False,
 ) -> dict[str, Any]:
-    """``rig train --with-ablation`` then ``rig eval`` of one seed; reuses a finished run folder."""
+    """``rig train --with-ablation`` then ``rig eval`` of one seed. ``reuse``: take a run folder that was
+    trained and evaluated before as it is; otherwise an existing one is renamed ``<run>.prev-<time>`` (kept)
+    and the seed is trained afresh, so that the figures printed are those of the code as it is now."""
     recordings = data / "recordings"
-    run.mkdir(parents=True, exist_ok=True)
     log = run.parent / f"{run.name}.log"
-    times: dict[str, float] = {}
-    if not (run / "report" / "report.json").is_file():
-        if run.exists() and not (run / "wo_contact" / "checkpoint.pt").is_file():
-            shutil.rmtree(run)  # an unfinished run of this benchmark: train it again from the start
+    if reuse and (run / "report" / "report.json").is_file():
+        say(f"run: reusing {run} (--reuse-runs)")
+        times = json.loads((run / "fidelity_times.json").read_text())
+    else:
+        if run.exists():
+            old = run.with_name(f"{run.name}.prev-{time.strftime('%Y%m%d-%H%M%S')}")
+            run.rename(old)
+            if log.exists():
+                log.rename(old.with_name(old.name + ".log"))
+            say(f"run: the earlier {run.name} is kept as {old.name}")
+        run.parent.mkdir(parents=True, exist_ok=True)
         cfg = run.parent / f"{run.name}.config.yaml"
-        cfg.write_text(yaml.safe_dump({"seed": seed, "progress": False}))
-        if not (run / "wo_contact" / "checkpoint.pt").is_file():
-            say(f"train: rig train --preset {preset} --with-ablation (seed {seed}) -> {run}")
-            t0 = time.monotonic()
-            _rig(
-                ["train", str(recordings), "--preset", preset, "--config", str(cfg), "--with-ablation",
-                 "--device", device, "--out", str(run)],
-                log,
-            )  # fmt: skip
-            times["train"] = time.monotonic() - t0
+        cfg.write_text(yaml.safe_dump({"seed": seed, "progress": False, **dict(size.train_overrides)}))
+        times: dict[str, float] = {}
+        say(f"train: rig train --preset {preset} --with-ablation (seed {seed}) -> {run}")
+        t0 = time.monotonic()
+        _rig(
+            ["train", str(recordings), "--preset", preset, "--config", str(cfg), "--with-ablation",
+             "--device", device, "--out", str(run)],
+            log,
+        )  # fmt: skip
+        times["train"] = time.monotonic() - t0
         say(f"eval: rig eval {run}")
         t0 = time.monotonic()
         args = ["eval", str(run), str(recordings), "--no-progress", "--device", device]
@@ -336,9 +379,6 @@ def train_and_eval(
         _rig(args, log)
         times["eval"] = time.monotonic() - t0
         (run / "fidelity_times.json").write_text(json.dumps(times) + "\n")
-    elif (run / "fidelity_times.json").is_file():
-        times = json.loads((run / "fidelity_times.json").read_text())
-        say(f"run: reusing {run} (already trained and evaluated)")
     report = json.loads((run / "report" / "report.json").read_text())
     return {"report": report, "times": times, "stages": _stage_lines(log)}
 
@@ -349,91 +389,28 @@ def _stage_lines(log: Path) -> list[str]:
     return [ln.strip() for ln in log.read_text().splitlines() if ln.startswith("train: ") and "stage" in ln]
 
 
-def _mean(values: list[float]) -> float:
-    vals = [v for v in values if v is not None and np.isfinite(v)]
-    return float(np.mean(vals)) if vals else float("nan")
-
-
 def summarize(report: dict[str, Any]) -> dict[str, Any]:
-    """Per group (``test``: the training objects' test trajectories, ``held_out``: the held-out objects,
-    and per object) and method: estimation / prediction CD, contact line mm, wrench force / torque error."""
-    rows = report["steps"]
-    groups: dict[str, Any] = {}
+    """:func:`virdo.evaluate.comparison` of a report (``test``, ``held_out``, ``train``, ``objects``) plus the
+    nominal CD of each object (``nominal``)."""
+    from virdo.evaluate import comparison
 
-    def block(sel: list[dict[str, Any]]) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for m in METHODS:
-            rs = [r for r in sel if r["method"] == m]
-            if not rs:
-                continue
-            est = [r for r in rs if r["kind"] == "estimation"]
-            pred = [r for r in rs if r["kind"] == "prediction"]
-            e = np.array([np.subtract(r["wrench_pred"], r["wrench_true"]) for r in pred if r["wrench_pred"]])
-            out[m] = {
-                "est": _mean([r["chamfer_x1e3"] for r in est]),
-                "pred": _mean([r["chamfer_x1e3"] for r in pred]),
-                "line_est": _mean([r["contact_mm"] for r in est]),
-                "line_pred": _mean([r["contact_mm"] for r in pred]),
-                "force": float(np.linalg.norm(e[:, :3], axis=1).mean()) if len(e) else float("nan"),
-                "torque": float(np.linalg.norm(e[:, 3:], axis=1).mean()) if len(e) else float("nan"),
-                "failed": sum(1 for r in rs if r["mesh_error"]),
-                "steps": len(est),
-            }
-        return out
-
-    groups["test"] = block([r for r in rows if r["group"] == "test"])
-    groups["held_out"] = block([r for r in rows if r["group"].startswith("unseen:")])
-    groups["train"] = block([r for r in rows if r["group"] == "train"])
-    objects = sorted({r["object"] for r in rows})
-    groups["objects"] = {
-        o: block(
-            [r for r in rows if r["object"] == o and r["group"] != "train" and r["group"] != "validation"]
-        )
-        for o in objects
-    }
-    groups["nominal"] = {o: v["nominal_chamfer_x1e3"] for o, v in report["objects"].items()}
-    return groups
+    out = comparison(report)
+    out["nominal"] = {o: v["nominal_chamfer_x1e3"] for o, v in report["objects"].items()}
+    return out
 
 
-def _fmt(v: float, digits: int = 3) -> str:
+def _fmt(v: float | None, digits: int = 3) -> str:
     return "-" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def format_group(title: str, block: dict[str, Any]) -> str:
-    cols = [m for m in METHODS if m in block]
-    lines = [
-        title,
-        "| metric | " + " | ".join(TITLES[m] for m in cols) + " | rigid / VIRDO++ | w/o c_t / VIRDO++ |",
-    ]
-    lines.append("|" + "---|" * (len(cols) + 3))
-    for key, name, digits in (
-        ("est", "estimation CD x1e3", 3),
-        ("pred", "prediction CD x1e3", 3),
-        ("line_est", "contact line est. [mm]", 2),
-        ("line_pred", "contact line pred. [mm]", 2),
-        ("force", "wrench pred. force [N]", 3),
-        ("torque", "wrench pred. torque [Nm]", 4),
-    ):
-        vals = [block[m][key] for m in cols]
-        ours = block.get("virdo", {}).get(key)
-        ratios = [
-            _fmt(block[m][key] / ours, 2) if m in block and ours else "-" for m in ("rigid", "wo_contact")
-        ]
-        lines.append(
-            f"| {name} | " + " | ".join(_fmt(x, digits) for x in vals) + " | " + " | ".join(ratios) + " |"
-        )
-    steps = block.get("virdo", {}).get("steps", 0)
-    failed = {TITLES[m]: block[m]["failed"] for m in cols if block[m]["failed"]}
-    lines.append(f"({steps} steps" + (f"; no surface to mesh: {failed}" if failed else "") + ")")
-    return "\n".join(lines)
-
-
 def format_seed(seed: int, res: dict[str, Any]) -> str:
+    from virdo.evaluate import format_comparison
+
     s = res["summary"]
     parts = [
         f"### seed {seed}",
-        format_group("Training objects, test trajectories (15 % occlusion):", s["test"]),
-        format_group("Held-out objects (object code inferred, 15 % occlusion):", s["held_out"]),
+        "Training objects, test trajectories (15 % occlusion):\n" + format_comparison(s["test"]),
+        "Held-out objects (object code inferred, 15 % occlusion):\n" + format_comparison(s["held_out"]),
         "Per object (test / held-out trajectories), CD x1e3 VIRDO++ / w/o c_t / rigid; nominal CD:",
     ]
     for o, b in s["objects"].items():
@@ -478,6 +455,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=Path, default=REPO / "runs" / "fidelity")
     ap.add_argument("--targets", action="store_true", help="check issue 12's targets (standard size)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    ap.add_argument(
+        "--reuse-runs", action="store_true", help="take seeds trained and evaluated before as they are"
+    )
+    ap.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="a dataset folder a fidelity run recorded before (fidelity-<size>-<key>) to use as it is, "
+        "also when the recording code changed since (its layout must be the size's)",
+    )
     args = ap.parse_args(argv)
     size = SIZES[args.size]
     preset = args.preset if args.preset != "auto" else ("paper" if args.device.startswith("cuda") else "cpu")
@@ -485,11 +472,14 @@ def main(argv: list[str] | None = None) -> int:
     print(describe(), flush=True)
     t_all = time.monotonic()
     deflection = check_flexible(size)
-    data, t_collect = ensure_dataset(args.size, size, args.data_root)
+    if args.dataset is not None:
+        data, t_collect = given_dataset(args.dataset, size), 0.0
+    else:
+        data, t_collect = ensure_dataset(args.size, size, args.data_root)
     results = []
     for seed in range(args.seeds):
         run = args.runs / f"{data.name}-{preset}-seed{seed}"
-        res = train_and_eval(data, run, preset, seed, args.device, size)
+        res = train_and_eval(data, run, preset, seed, args.device, size, reuse=args.reuse_runs)
         res["seed"] = seed
         res["summary"] = summarize(res["report"])
         results.append(res)

@@ -296,6 +296,13 @@ def eval_cmd(
     occlusion: Annotated[
         float, typer.Option(help="Hide the bottom fraction of the tool's height on test clouds (0: none).")
     ] = 0.15,
+    prior_std: Annotated[
+        float | None,
+        typer.Option(
+            help="Std of the particles' prior and propagation noise (default: that of the run's trained "
+            "contact latents; the paper: 0.01)."
+        ),
+    ] = None,
     ablation: Annotated[
         Path | None,
         typer.Option("--ablation", help="The w/o-c_t run (default: RUN/wo_contact when it exists)."),
@@ -340,6 +347,7 @@ def eval_cmd(
         epochs=epochs,
         explore=explore,
         occlusion=occlusion,
+        prior_std=prior_std,
         resolution=resolution,
         max_trajectories=max_trajectories,
         train_trajectories=train_trajectories,

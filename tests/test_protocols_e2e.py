@@ -125,7 +125,8 @@ def test_bike_chain_grid_trains_and_its_random_positions_test(sim_rig: Path, tmp
     )
     assert set(doc["train"]["bike_chain"]) == _fingerprints(grid.session_dir), "the grid is what it trains on"
     assert set(doc["test"]["bike_chain"]) == _fingerprints(random), "the random positions are its test set"
-    assert report["objects"]["bike_chain"]["trajectories"] == {"train": 1, "test": 1, "unseen": 0}
+    counts = {"train": 1, "validation": 0, "test": 1, "unseen": 0}
+    assert report["objects"]["bike_chain"]["trajectories"] == counts
     groups = {(r["session"], r["group"]) for r in report["steps"]}
     assert groups == {(grid.session_dir.name, "train"), (random.name, "test")}
     assert report["paper_column"] == "chain"
@@ -145,7 +146,8 @@ def test_wok_collects_trains_and_evaluates(sim_rig: Path, tmp_path: Path) -> Non
     doc, report, said = _train_and_eval(tmp_path, rec)
     assert "2 trajectories (1 train, 0 validation, 1 test)" in said, said
     assert set(doc["train"]["spatula_1"]) | set(doc["test"]["spatula_1"]) == _fingerprints(res.session_dir)
-    assert report["objects"]["spatula_1"]["trajectories"] == {"train": 1, "test": 1, "unseen": 0}
+    counts = {"train": 1, "validation": 0, "test": 1, "unseen": 0}
+    assert report["objects"]["spatula_1"]["trajectories"] == counts
     assert report["contact_line_left_out"] == {"wok": 6}, "every wok step, counted"
     assert all(r["contact_mm"] is None for r in report["steps"])
     # every wok step enters the Chamfer table: scored, or its mesh failure recorded (a tiny budget's SDF

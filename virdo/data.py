@@ -419,9 +419,9 @@ class SupervisionConfig:
       bound of its signed distance (``off_lower``; the loss penalizes only an SDF below it). The deformed
       surface lies within U of the nominal one, U the largest displacement; so a point with nominal signed
       distance s_nom > U is outside the deformed object, at distance >= s_nom - U. U is estimated from the
-      data: ``shadow_slack`` times the largest (over the sampler's steps) 99th percentile of the cloud
-      points' distances to the nominal surface (which sees only the displacement's normal part, hence the
-      slack). Nominal distances come from the nominal surface points (nearest point, signed by its
+      data, per object: ``shadow_slack`` times the largest (over the object's steps) 99th percentile of the
+      cloud points' distances to the nominal surface (which sees only the displacement's normal part, hence
+      the slack). Nominal distances come from the nominal surface points (nearest point, signed by its
       normal). Everything else stays unbounded (``off_lower = -inf``: minimum correction only).
 
     **Why carve** (reading of Eq. 3): the paper's Omega is "the 3D querying space" with a target s* for
@@ -617,6 +617,12 @@ class WindowSampler:
     A window is ``(trajectory position, t0)`` with steps ``t0 .. t0 + w`` all present; trajectories shorter
     than ``w + 1`` steps give none. ``contact_rows`` maps each training step to its contact-latent row;
     ``None`` for held-out (validation) trajectories, whose windows carry row 0 and get their latent inferred.
+
+    ``pool > 0``: the off-surface supervision of each step is computed once, ``pool`` times ``n_off`` points
+    from a stream seeded by ``pool_seed`` and the step (so a resumed run draws the same pool), and every
+    draw takes ``n_off`` of them (each kind in its share): the k-d tree and line-of-sight queries, half of
+    a CPU training step's time when made afresh per draw, are made once (as DeepSDF precomputes its samples
+    per shape). ``pool = 0``: fresh points every draw.
     """
 
     def __init__(
@@ -629,6 +635,9 @@ class WindowSampler:
         n_nominal: int,
         supervision: SupervisionConfig,
         contact_rows: dict[tuple[int, int, int], int] | None,
+        *,
+        pool: int = 0,
+        pool_seed: int = 0,
     ) -> None:
         if horizon < 0:
             raise ValueError(f"horizon w must be >= 0, got {horizon}")
@@ -638,13 +647,18 @@ class WindowSampler:
         self.n_on, self.n_off, self.n_nominal = n_on, n_off, n_nominal
         self.supervision = supervision
         self.contact_rows = contact_rows
+        if isinstance(pool, bool) or not isinstance(pool, int) or pool < 0:
+            raise ValueError(f"pool must be an integer >= 0, got {pool!r}")
+        self.pool, self.pool_seed = pool, pool_seed
+        self._pools: dict[tuple[int, int, int], tuple] = {}
         self.windows: list[tuple[int, int]] = [
             (j, t0) for j, tr in enumerate(self.trajectories) for t0 in range(len(tr) - horizon)
         ]
         self._trees: dict[tuple[int, int, int], cKDTree] = {}
         self._sight: dict[tuple[int, int, int], _LineOfSight] = {}
         self._nominal_trees: dict[int, cKDTree] = {}
-        self.displacement_bound = self._displacement_bound() if supervision.shadow else math.inf
+        #: U of ``SupervisionConfig.shadow`` per object index (``inf``: no bound)
+        self.displacement_bound: dict[int, float] = self._displacement_bounds() if supervision.shadow else {}
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -669,14 +683,16 @@ class WindowSampler:
         side = np.sign(((x - o.points[k]) * o.normals[k]).sum(axis=1))
         return (np.where(side == 0, 1.0, side) * d).astype(np.float32)
 
-    def _displacement_bound(self) -> float:
-        """U of ``SupervisionConfig.shadow``: slack x the largest per-step 99th percentile cloud offset."""
-        worst = 0.0
+    def _displacement_bounds(self) -> dict[int, float]:
+        """U of ``SupervisionConfig.shadow`` per object: slack x the largest per-step 99th percentile of its
+        clouds' offsets from its nominal surface. Per object, not over all: a stiff tool's bound stays
+        tight (its unobserved side cannot move farther than it bends) beside one that bends by centimetres."""
+        worst: dict[int, float] = {}
         for tr in self.trajectories:
             for s in tr.steps:
                 d = self._nominal_tree(s.object_index).query(s.cloud)[0]
-                worst = max(worst, float(np.quantile(d, 0.99)))
-        return self.supervision.shadow_slack * worst if worst > 0 else math.inf
+                worst[s.object_index] = max(worst.get(s.object_index, 0.0), float(np.quantile(d, 0.99)))
+        return {o: self.supervision.shadow_slack * w if w > 0 else math.inf for o, w in worst.items()}
 
     def _line_of_sight(self, s: StepData) -> _LineOfSight:
         key = (s.object_index, s.trajectory, s.step)
@@ -686,14 +702,14 @@ class WindowSampler:
             self._sight[key] = sight
         return sight
 
-    def _step_points(
-        self, s: StepData, rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _off_surface(
+        self, s: StepData, rng: np.random.Generator, n_off: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+        """``n_off`` off-surface points of step ``s`` with their supervision (:class:`SupervisionConfig`):
+        ``(points, sdf, mask, lower, counts)``, the kinds in the order near_out, near_in, ray, uniform."""
         sup = self.supervision
         m = s.cloud.shape[0]
-        k = _pick(rng, m, self.n_on)
-        on, nrm = s.cloud[k], s.normals[k]
-        n_out, n_in, n_ray, n_uni = sup.counts(self.n_off)
+        n_out, n_in, n_ray, n_uni = counts = sup.counts(n_off)
         k = rng.integers(0, m, size=n_out)
         p_out = s.cloud[k] + sup.eps_out * s.normals[k]
         k = rng.integers(0, m, size=n_in)
@@ -724,15 +740,44 @@ class WindowSampler:
             free = self._line_of_sight(s).free(p_uni, sup.carve_margin) & (d >= sup.carve_margin)
             d_uni[free], m_uni[free] = d[free], 1.0
         l_uni = np.full(n_uni, -np.inf, np.float32)
-        if sup.shadow and n_uni and math.isfinite(self.displacement_bound):
-            s_nom = self._nominal_sdf(s.object_index, p_uni) - self.displacement_bound
+        bound = self.displacement_bound.get(s.object_index, math.inf)
+        if sup.shadow and n_uni and math.isfinite(bound):
+            s_nom = self._nominal_sdf(s.object_index, p_uni) - bound
             bounded = (m_uni == 0) & (s_nom > 0)
             l_uni[bounded] = s_nom[bounded]
         lower = np.concatenate([np.full(n_out + n_in + n_ray, -np.inf, np.float32), l_uni])
         off = np.concatenate([p_out, p_in, p_ray, p_uni]).astype(np.float32)
         sdf = np.concatenate([np.full(n_out, sup.eps_out), np.full(n_in, -sup.eps_in), d_ray, d_uni])
         mask = np.concatenate([np.ones(n_out + n_in + n_ray), m_uni])
-        return on, nrm, off, sdf.astype(np.float32), mask.astype(np.float32), lower
+        return off, sdf.astype(np.float32), mask.astype(np.float32), lower, counts
+
+    def _pooled(self, s: StepData, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """``n_off`` off-surface points drawn from the step's pool (``pool`` times as many, made once per
+        step from its own seeded stream), each kind in its share, without replacement within a draw."""
+        key = (s.object_index, s.trajectory, s.step)
+        pooled = self._pools.get(key)
+        if pooled is None:
+            stream = np.random.default_rng([self.pool_seed, 17, *key])
+            pooled = self._pools[key] = self._off_surface(s, stream, self.n_off * self.pool)
+        off, sdf, mask, lower, have = pooled
+        want = self.supervision.counts(self.n_off)
+        starts = np.cumsum((0, *have[:-1]))
+        idx = np.concatenate(
+            [a + rng.choice(h, size=w, replace=w > h) for a, h, w in zip(starts, have, want, strict=True)]
+        ).astype(np.int64)
+        return off[idx], sdf[idx], mask[idx], lower[idx]
+
+    def _step_points(
+        self, s: StepData, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        m = s.cloud.shape[0]
+        k = _pick(rng, m, self.n_on)
+        on, nrm = s.cloud[k], s.normals[k]
+        if self.pool:
+            off, sdf, mask, lower = self._pooled(s, rng)
+        else:
+            off, sdf, mask, lower, _ = self._off_surface(s, rng, self.n_off)
+        return on, nrm, off, sdf, mask, lower
 
     def sample(self, window_ids: Sequence[int], rng: np.random.Generator) -> WindowBatch:
         T = self.horizon + 1

@@ -33,6 +33,13 @@ surface (the ``surface`` an episode records, ``wok`` for the wok protocol) are l
 table and counted (``contact_line_left_out`` in ``report.json``, a sentence under Tab. 2 in ``report.md``);
 their Chamfer and wrench numbers are scored as every other step's.
 
+**The filter's prior** (paper: N(0, 0.01) for the initial particles, the explorers and the propagation
+noise): N(0, s^2) with s the std of the run's trained contact latents (:func:`latent_std`), unless
+``prior_std`` says otherwise; Refine's step is :data:`REFINE_LR_PER_PRIOR_STD` times s (2e-3 at s = 0.01).
+The latents' scale is arbitrary to the networks and depends on the training (0.015-0.04 measured here): a
+prior narrower than the latents the dynamics were trained on leaves the particles where no trained state
+is.
+
 **Occlusion** (paper: "occlusions at the bottom 0.15 x spatula-height"): the filter sees the step's cloud
 without the points in the bottom ``occlusion`` fraction of the tool's height, height measured along the tool
 axis (:data:`rig.processing.TOOL_UP_WRIST`) over the object's nominal scan
@@ -117,6 +124,7 @@ __all__ = [
     "evaluate",
     "format_comparison",
     "format_main_tables",
+    "latent_std",
     "load_trajectories",
 ]
 
@@ -195,6 +203,18 @@ PAPER: dict[str, Any] = {
 }
 
 
+#: Refine's Adam step size per unit of the prior's std: 2e-3 at the paper's N(0, 0.01) (RefineConfig's
+#: default), so that e = 10 epochs reach about two prior stds whatever scale the run's latents have.
+REFINE_LR_PER_PRIOR_STD = 0.2
+
+
+def latent_std(model: Virdo) -> float:
+    """The std of a model's trained contact latents (all rows and components), the filter's prior by
+    default (``EvalConfig.prior_std``); 0.01 (the paper's) for a model without any."""
+    w = model.contact_latents.weight.detach()
+    return float(w.std()) if w.numel() > 1 else 0.01
+
+
 class EvalError(RigError, ValueError):
     """Inputs evaluation cannot work from (a run that does not match the recordings, bad settings)."""
 
@@ -222,6 +242,8 @@ class EvalConfig:
     contact_spacing: float = 0.01
     table_height: float = 0.0
     object_code_steps: int = 500
+    prior_std: float | None = None
+    refine_lr: float | None = None
     max_trajectories: int | None = None
     train_trajectories: int | None = None
     include_validation: bool = False
@@ -253,6 +275,10 @@ class EvalConfig:
             integer("train_trajectories", 0)
         if not isinstance(self.include_validation, bool):
             raise EvalError(f"include_validation must be true or false, got {self.include_validation!r}")
+        for name in ("prior_std", "refine_lr"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise EvalError(f"{_flag(name)} must be a number > 0 (or left out: auto), got {v!r}")
         if not (isinstance(self.gamma, int | float) and math.isfinite(self.gamma) and self.gamma >= 0):
             raise EvalError(f"--gamma must be a finite number >= 0, got {self.gamma!r}")
         if not (isinstance(self.explore, int | float) and 0.0 <= self.explore <= 1.0):
@@ -266,12 +292,18 @@ class EvalConfig:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise EvalError(f"{_flag(name)} must be a number > 0, got {v!r}")
 
-    def filter_config(self) -> FilterConfig:
+    def filter_config(self, latent_std: float = 0.01) -> FilterConfig:
+        """The filter's settings; ``latent_std`` is the std of the run's trained contact latents, the prior
+        when ``prior_std`` is ``None``."""
+        prior = self.prior_std if self.prior_std is not None else latent_std
+        lr = self.refine_lr if self.refine_lr is not None else REFINE_LR_PER_PRIOR_STD * prior
         return FilterConfig(
             particles=self.particles,
             gamma=self.gamma,
             explore=self.explore,
-            refine=RefineConfig(epochs=self.epochs, points=self.refine_points),
+            prior_std=prior,
+            noise_std=prior,
+            refine=RefineConfig(epochs=self.epochs, points=self.refine_points, lr=lr),
         )
 
 
@@ -507,7 +539,7 @@ def _run_filter(
     visible: Any,
     tick: Any,
 ) -> list[_StepOutput]:
-    pf = ParticleFilter(model, alpha, obj.points, cfg.filter_config(), seed=cfg.seed)
+    pf = ParticleFilter(model, alpha, obj.points, cfg.filter_config(latent_std(model)), seed=cfg.seed)
     out = []
     for t, s in enumerate(traj.steps):
         t0 = time.perf_counter()
@@ -801,6 +833,13 @@ def evaluate(
             bar.close()
 
     report = _summarize(rows, cfg, objects, trajs, models, nominal_cd, code_fit, filter_seconds)
+    fc = cfg.filter_config(latent_std(model))
+    report["filter"] = {
+        "prior_std": fc.prior_std,
+        "noise_std": fc.noise_std,
+        "refine_lr": fc.refine.lr,
+        "latent_std": latent_std(model),
+    }
     report["run"] = str(run_dir)
     report["recordings"] = str(recordings)
     report["ablation"] = str(abl_path) if "wo_contact" in models else None
@@ -1284,7 +1323,11 @@ def format_report(report: dict[str, Any]) -> str:
         "(sim: the simulator's full deformed surface; observed: the unoccluded cloud; the contact line of "
         "either by the paper's z <= eps mask)",
         f"- filter: n = {cfg['particles']} particles, e = {cfg['epochs']} Refine epochs on "
-        f"{cfg['refine_points']} points, gamma = {cfg['gamma']}, beta = {cfg['explore']}; occlusion "
+        f"{cfg['refine_points']} points (Adam step {report['filter']['refine_lr']:.3g}), gamma = "
+        f"{cfg['gamma']}, beta = {cfg['explore']}, prior and propagation noise N(0, "
+        f"{report['filter']['prior_std']:.3g}^2) ("
+        + ("the std of the run's trained contact latents" if cfg["prior_std"] is None else "--prior-std")
+        + f"); occlusion "
         f"{cfg['occlusion']:.0%} of the tool's height on test trajectories and unseen objects"
         + (" and on training trajectories" if cfg["occlude_train"] else ""),
         f"- Chamfer: {cfg['surface_points']} marching-cubes points ({cfg['resolution']}^3 grid over "

@@ -81,6 +81,7 @@ from virdo.model import Virdo, VirdoConfig
 
 __all__ = [
     "CHECKPOINT_NAME",
+    "CPU_MIN_CORRECTION",
     "METRICS_NAME",
     "PLOT_NAME",
     "PRESETS",
@@ -125,6 +126,11 @@ Measured on the synthetic paddles (tiny preset, 30 stage-2 epochs, free-space su
 (rigid body 2.44). Only training uses it; the filter's Refine keeps the table's weights
 (``RefineConfig.weights``). A run's weights are stored in its checkpoint (``train_config``), so runs
 written before keep theirs."""
+
+CPU_MIN_CORRECTION = 3e4
+"""lambda_5 of the ``cpu`` preset's stage 2: with its contact latents trained at 20x the rate (see the
+preset), 3e4 kept D from drifting where no scan looked (the handle and the blade's back face) and improved
+every tool's estimate over 3e3 (measurements beside the preset)."""
 
 
 @dataclass(frozen=True)
@@ -218,6 +224,14 @@ class TrainConfig:
         checkpoint_every_steps: also checkpoint every N optimizer steps (0: epoch ends only).
         max_steps: stop after this many optimizer steps in total (checkpointing first); None: run to the end.
         progress / plot: show the tqdm bar / write ``loss_curves.png`` at epoch ends.
+        contact_lr_scale: stage 2's learning rate of the contact latents, as a multiple of the stage's. An
+            auto-decoded latent row (one per training step) gets a gradient only when its step starts a
+            window, once per epoch, while the networks get one every optimizer step: at the networks' rate
+            the rows barely leave their N(0, 0.01^2) init in a CPU-sized run (25 updates of at most lr
+            each), and the force module learns to ignore latents that are noise. DeepSDF likewise gives its
+            auto-decoded codes their own rate.
+        sample_pool: stage 2 draws each step's off-surface points from a pool of this many times ``n_off``
+            made once per step (:class:`virdo.data.WindowSampler`); 0: fresh points for every draw.
         object_module_from: a run folder (or checkpoint) trained on the same objects whose object module
             (object codes and Psi_o) this run takes instead of training its own: stage 1 is skipped
             (``status: shared``). ``rig train --with-ablation`` gives the w/o-c_t model the full model's,
@@ -246,18 +260,30 @@ class TrainConfig:
     progress: bool = True
     plot: bool = True
     object_module_from: str | None = None
+    contact_lr_scale: float = 1.0
+    sample_pool: int = 0
 
     def __post_init__(self) -> None:
         for name in ("n_on", "n_nominal"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("n_off", "horizon", "seed", "checkpoint_every_steps", "val_windows", "val_code_steps"):
+        for name in (
+            "n_off",
+            "horizon",
+            "seed",
+            "checkpoint_every_steps",
+            "val_windows",
+            "val_code_steps",
+            "sample_pool",
+        ):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {getattr(self, name)!r}")
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 0):
             raise ValueError(f"TrainConfig.max_steps must be None or an integer >= 0, got {self.max_steps!r}")
         if not isinstance(self.val_points, int | float) or not 0 < self.val_points <= 1:
             raise ValueError(f"TrainConfig.val_points must be in (0, 1], got {self.val_points!r}")
+        if not isinstance(self.contact_lr_scale, int | float) or not self.contact_lr_scale > 0:
+            raise ValueError(f"TrainConfig.contact_lr_scale must be > 0, got {self.contact_lr_scale!r}")
         if not isinstance(self.val_code_lr, int | float) or not self.val_code_lr > 0:
             raise ValueError(f"TrainConfig.val_code_lr must be > 0, got {self.val_code_lr!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
@@ -351,6 +377,15 @@ PRESETS: dict[str, TrainConfig] = {
         n_off=3200,
         n_nominal=800,
         horizon=3,
+        sample_pool=4,
+        # measured on the small flexible sim set (spatula_2/7/8 trained, spatula_9 held out; stage 2 of
+        # 12 min from one stage 1; test estimation Chamfer x1e3 of 2/7/8, then 9): contact latents at the
+        # networks' rate and lambda_5 3e3 0.579/0.452/0.548, 1.16 (latents stay at std 0.017 and the
+        # ablation without them is as good); latents at 20x 0.437/0.364/0.428, 0.94; at 60x 0.558/0.454/
+        # 0.539, 1.05; 20x with lambda_5 3e4 0.405/0.303/0.414, 0.86 (the least drift of D where no scan
+        # looked, which had made the stiff spatula_2 worse than its rigid nominal shape)
+        contact_lr_scale=20.0,
+        weights=LossWeights(min_correction=CPU_MIN_CORRECTION),
     ),
     # CPU-sized: 40 stage-1 epochs bring a sim spatula's nominal Chamfer x1e3 to 0.4 in about 15 s on one
     # core (10 epochs: 2.8)
@@ -765,14 +800,29 @@ class _Validation:
         return {k: v / count for k, v in sums.items()}
 
 
-def make_adam(params: Sequence[nn.Parameter], lr: float) -> torch.optim.Adam:
+def make_adam(params: Sequence[nn.Parameter] | Sequence[dict[str, Any]], lr: float) -> torch.optim.Adam:
     """Adam (the paper's optimizer), fused where the device supports it: on CPU the fused step over the 34 M
     parameters of the paper-size Psi_o takes ~40 ms instead of ~490 ms for the default loop (measured here).
+    ``params``: parameters, or parameter groups (dicts with their own ``lr``).
     """
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, TypeError, ValueError):
         return torch.optim.Adam(params, lr=lr)
+
+
+def _param_groups(model: Virdo, stage: int, sc: StageConfig, cfg: TrainConfig) -> list[dict[str, Any]]:
+    """The trainable parameters of ``stage`` as Adam groups: in stage 2 the contact latents get
+    ``cfg.contact_lr_scale`` times the stage's learning rate (``TrainConfig.contact_lr_scale``)."""
+    latents = {id(p) for p in model.contact_latents.parameters()}
+    params = [p for p in model.parameters() if p.requires_grad]
+    rest = [p for p in params if id(p) not in latents]
+    own = [p for p in params if id(p) in latents]
+    groups = [{"params": rest, "lr": sc.lr, "scale": 1.0}]
+    if own:
+        scale = cfg.contact_lr_scale if stage == 2 else 1.0
+        groups.append({"params": own, "lr": sc.lr * scale, "scale": scale})
+    return [g for g in groups if g["params"]]
 
 
 def _epoch_order(seed: int, stage: int, epoch: int, n_items: int, per_step: int) -> np.ndarray:
@@ -870,7 +920,16 @@ def _train(
     rows = contact_index(data.train_trajectories)
     model_cfg = _model_config(cfg, data, len(rows))
     windows = WindowSampler(
-        data, data.train_trajectories, cfg.horizon, cfg.n_on, cfg.n_off, cfg.n_nominal, cfg.supervision, rows
+        data,
+        data.train_trajectories,
+        cfg.horizon,
+        cfg.n_on,
+        cfg.n_off,
+        cfg.n_nominal,
+        cfg.supervision,
+        rows,
+        pool=cfg.sample_pool,
+        pool_seed=cfg.seed,
     )
     if cfg.stage2.epochs > 0 and len(windows) == 0:
         raise TrainingError(
@@ -1001,9 +1060,14 @@ def _train(
         track = tracking.setdefault(stage, _new_tracking(sc))
         model.set_stage(stage)
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = make_adam(params, sc.lr)
+        groups = _param_groups(model, stage, sc, cfg)
+        if opt_state and len(opt_state.get("param_groups", [])) != len(groups):
+            groups = [{"params": params, "lr": sc.lr, "scale": 1.0}]  # a run saved with one group: keep it
+        opt = make_adam(groups, sc.lr)
         if opt_state:
             opt.load_state_dict(opt_state)
+            for g in opt.param_groups:
+                g.setdefault("scale", 1.0)
             opt_state = None
         module: nn.Module = _StageLoss(model, stage, cfg.weights, cfg.loss)
         if d.world > 1:
@@ -1112,7 +1176,7 @@ def _train(
                 elif sc.lr_patience and track["since_lr"] >= sc.lr_patience:
                     track["since_lr"] = 0
                     for g in opt.param_groups:
-                        g["lr"] = max(sc.min_lr, g["lr"] * sc.lr_factor)
+                        g["lr"] = max(sc.min_lr * g["scale"], g["lr"] * sc.lr_factor)
                 log_row(
                     {"stage": stage, "epoch": epoch - 1, "step": global_step, "kind": "validation"}
                     | {"lr": opt.param_groups[0]["lr"]}
