@@ -319,11 +319,14 @@ def given_dataset(folder: Path, size: Size, say: Any = print) -> Path:
             f"--dataset {folder}: not a complete fidelity dataset (no COMPLETE file); pass a folder "
             "fidelity-<size>-<key> that an earlier run finished, or leave --dataset out to record one"
         )
-    recorded = json.loads(done.read_text()).get("size")
-    if recorded != json.loads(json.dumps(asdict(size))):
+    fields = ("train", "held_out", "train_episodes", "held_out_episodes", "steps")  # what was recorded
+    recorded = json.loads(done.read_text()).get("size") or {}
+    wanted = json.loads(json.dumps({k: asdict(size)[k] for k in fields}))
+    got = {k: recorded.get(k) for k in fields}
+    if got != wanted:
         raise CommandFailed(
-            f"--dataset {folder}: recorded for another layout ({recorded}) than this size's "
-            f"({asdict(size)}); pass the --size it was recorded for"
+            f"--dataset {folder}: recorded for another layout ({got}) than this size's ({wanted}); pass the "
+            "--size it was recorded for"
         )
     say(f"dataset: {folder} as given (--dataset; its content key was not checked)")
     return folder
