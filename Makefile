@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.stamp-setup
 
-.PHONY: setup demo test lint clean system-deps
+.PHONY: setup demo test lint clean system-deps fidelity
 
 setup: system-deps $(STAMP)
 
@@ -42,7 +42,10 @@ demo: setup
 	$(BIN)/python -m rig.demo
 
 test: setup
-	$(BIN)/python -m pytest -m "slow or not slow"
+	$(BIN)/python -m pytest -m "not fidelity"
+
+fidelity: setup
+	$(BIN)/python -m pytest -m fidelity
 
 lint: setup
 	$(BIN)/ruff check .
