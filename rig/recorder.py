@@ -194,17 +194,30 @@ class StreamStats:
     #: The distinct publishers seen (``RawMessage.source``): more than one is a second process publishing
     #: on this stream (flag ``multiple_publishers``), e.g. another rig's devices on the same keys.
     publishers: list[str] = field(default_factory=list)
+    #: The largest and smallest step of the device time (``publish`` time, ns) between two consecutive
+    #: sequence numbers: at a steady rate both stay near one period; a step of several periods with no
+    #: sequence missing is a jump of the device clock's mapping (flag ``device_time_jumps``).
+    max_step_ns: int = 0
+    min_step_ns: int = 0
 
     def observe(self, seq: int, log_ns: int, pub_ns: int) -> None:
         if self.received == 0:
             self.first_log_ns, self.first_publish_ns = log_ns, pub_ns
             self.first_sequence = seq
         self.received += 1
+        prev_pub = self.last_publish_ns
         self.last_log_ns, self.last_publish_ns = log_ns, pub_ns
         if seq == 0:
             self.no_envelope += 1
             return
         last = self.last_sequence
+        if last != 0 and seq == last + 1:
+            step = pub_ns - prev_pub
+            if self.max_step_ns == 0 and self.min_step_ns == 0:
+                self.max_step_ns = self.min_step_ns = step
+            else:
+                self.max_step_ns = max(self.max_step_ns, step)
+                self.min_step_ns = min(self.min_step_ns, step)
         if last == 0 or seq == last + 1:
             self.last_sequence = seq
         elif seq > last:
@@ -223,6 +236,14 @@ class StreamStats:
         """Arrival rate between the first and the last message (nan with fewer than two)."""
         span = self.duration_s
         return (self.received - 1) / span if self.received > 1 and span > 0 else math.nan
+
+    @property
+    def device_time_jumps(self) -> bool:
+        """A step of the device time of more than 3 mean periods between consecutive samples."""
+        if self.received < 10 or self.last_publish_ns <= self.first_publish_ns:
+            return False
+        period = (self.last_publish_ns - self.first_publish_ns) / (self.received - 1)
+        return self.max_step_ns > 3 * period
 
     @property
     def dropped(self) -> int:
@@ -249,12 +270,12 @@ class EpisodeStats:
     ``schema_changed`` (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``),
     ``rejected_messages`` (derived messages or metadata the writer refused; see ``problems``),
     ``multiple_publishers`` (a bus stream came from more than one publisher: see its ``publishers``),
-    ``wrench_underfilled`` (steps whose wrench window held too few samples; ``step_flags`` counts the steps
-    per ``StepRecord`` flag), ``refused_messages`` (bus messages the bus layer refused, e.g. a bad envelope;
-    ``refused`` counts them per topic, ``problems`` says why), ``write_error``. ``max_lag_s`` is the longest
-    a bus message waited between its arrival and its write
-    (with ``max_backlog``, the queue's peak length): a SIGKILL loses at most about that plus the flush
-    interval.
+    ``device_time_jumps`` (a WrenchSample stream's device time stepped more than 3 mean periods between
+    consecutive samples: see its ``max_step_ns``), ``wrench_underfilled`` (steps whose wrench window held too
+    few samples; ``step_flags`` counts the steps per ``StepRecord`` flag), ``refused_messages`` (bus messages
+    the bus layer refused, e.g. a bad envelope; ``refused`` counts them per topic, ``problems`` says why),
+    ``write_error``. ``max_lag_s`` is the longest a bus message waited between its arrival and its write (with
+    ``max_backlog``, the queue's peak length): a SIGKILL loses at most about that plus the flush interval.
     """
 
     path: Path
@@ -846,6 +867,8 @@ class EpisodeWriter:
                 self._flag("wrench_sensor_gaps")
             if is_wrench and st.status_faults:
                 self._flag("wrench_status_faults")
+            if is_wrench and st.device_time_jumps:
+                self._flag("device_time_jumps")
             if st.out_of_order:
                 self._flag("out_of_order")
         if self.stats.tail_missing:

@@ -447,6 +447,8 @@ class ChannelSummary:
     lost_before_samples: int | None = None
     #: Distinct publishers the recorder saw on a bus stream (None when not known).
     publishers: int | None = None
+    #: Wrench streams: the smallest and largest device-time step between consecutive samples (ns).
+    time_steps_ns: tuple[int, int] | None = None
 
 
 @dataclass
@@ -614,6 +616,7 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
                 len(st.publishers) or None,
+                (st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None,
             )
         else:
             first, last = ranges.get(ch.id, [0, 0])
@@ -677,8 +680,11 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 st.missing if is_bus else None,
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
+                time_steps_ns=(st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None,
             )
         )
+        if is_bus and _is_wrench(ch) and st.device_time_jumps and "device_time_jumps" not in info.flags:
+            info.flags.append("device_time_jumps")
         if is_bus and _is_wrench(ch) and st.missing:
             info.flags.append("wrench_gaps")
         if is_bus and _is_wrench(ch) and st.lost_before_samples:
@@ -791,6 +797,9 @@ def format_info(report: InfoReport) -> str:
                     extra += f", sensor-lost samples {c.lost_before_samples}"
                 if c.publishers and c.publishers > 1:
                     extra += f", {c.publishers} PUBLISHERS"
+                if c.time_steps_ns is not None:
+                    lo, hi = (v / 1e6 for v in c.time_steps_ns)
+                    extra += f", device time steps {lo:.2f}-{hi:.2f} ms"
                 if c.bytes is not None:
                     extra += f", {_fmt_size(c.bytes)}"
                 rate = _fmt_rate(c.rate_hz)
@@ -808,6 +817,12 @@ def format_info(report: InfoReport) -> str:
     gappy = [e for e in eps if "wrench_gaps" in e.flags]
     if gappy:
         lines.append(f"  wrench gaps in: {', '.join(e.path.name for e in gappy)}")
+    jumpy = [e for e in eps if "device_time_jumps" in e.flags]
+    if jumpy:
+        lines.append(
+            "  device time jumped (a step of more than 3 periods between consecutive wrench samples) in: "
+            + ", ".join(e.path.name for e in jumpy)
+        )
     thin = [e for e in eps if e.underfilled_steps]
     if thin:
         lines.append(

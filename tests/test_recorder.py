@@ -3,6 +3,7 @@ recorder with its stop handshake, session folders, resume, and a SIGKILL in the 
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -190,6 +191,27 @@ def test_gaps_duplicates_and_sensor_losses_are_counted_and_flagged(tmp_path: Pat
     assert json.loads(end["streams"])["/ft/wrench"]["missing"] == 5
 
 
+def test_a_jump_of_the_device_time_is_flagged_and_shown(tmp_path: Path) -> None:
+    """No sequence missing, but the device time of one sample steps 40 ms (the F/T node's clock mapping
+    jumped, issue 14): flagged device_time_jumps, and rig info shows the range of the steps."""
+    from rig.recording import format_info, info
+
+    w = EpisodeWriter(tmp_path / episode_filename(0), {})
+    for seq in range(1, 101):
+        raw = wrench_raw(seq)
+        if seq > 50:
+            raw = dataclasses.replace(raw, device_time_ns=raw.device_time_ns + 40_000_000)
+        w.write_raw(raw)
+    stats = w.close()
+    st = stats.streams["/ft/wrench"]
+    assert (st.min_step_ns, st.max_step_ns) == (142_857, 142_857 + 40_000_000)
+    assert "device_time_jumps" in stats.flags and stats.gaps == {}
+    text = format_info(info(tmp_path / episode_filename(0)))
+    assert "device time steps 0.14-40.14 ms" in text and "device time jumped" in text, text
+    # the same when rig info reads every message (an unfinished file, or --verify)
+    assert "device time steps 0.14-40.14 ms" in format_info(info(tmp_path, verify=True))
+
+
 def test_a_clean_stream_is_not_flagged(tmp_path: Path) -> None:
     w = EpisodeWriter(tmp_path / episode_filename(0), {})
     for seq in range(1, 101):
@@ -197,6 +219,10 @@ def test_a_clean_stream_is_not_flagged(tmp_path: Path) -> None:
     stats = w.close()
     assert stats.ok and stats.flags == [] and stats.gaps == {}
     assert stats.streams["/ft/wrench"].rate_hz == pytest.approx(1e9 / 142_857, rel=1e-6)
+    assert (
+        stats.streams["/ft/wrench"].max_step_ns == 142_857
+        and not stats.streams["/ft/wrench"].device_time_jumps
+    )
 
 
 def test_metadata_records(tmp_path: Path) -> None:
