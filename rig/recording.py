@@ -450,6 +450,13 @@ class ChannelSummary:
     #: Wrench streams: the smallest and largest device-time step between consecutive samples (ns).
     time_steps_ns: tuple[int, int] | None = None
 
+    @property
+    def time_jumps(self) -> bool:
+        """A device-time step of more than 3 mean periods between consecutive samples."""
+        if self.time_steps_ns is None or self.count < 10 or self.last_log_ns <= self.first_log_ns:
+            return False
+        return self.time_steps_ns[1] > 3 * (self.last_log_ns - self.first_log_ns) / (self.count - 1)
+
 
 @dataclass
 class EpisodeInfo:
@@ -683,8 +690,6 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 time_steps_ns=(st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None,
             )
         )
-        if is_bus and _is_wrench(ch) and st.device_time_jumps and "device_time_jumps" not in info.flags:
-            info.flags.append("device_time_jumps")
         if is_bus and _is_wrench(ch) and st.missing:
             info.flags.append("wrench_gaps")
         if is_bus and _is_wrench(ch) and st.lost_before_samples:
@@ -817,10 +822,11 @@ def format_info(report: InfoReport) -> str:
     gappy = [e for e in eps if "wrench_gaps" in e.flags]
     if gappy:
         lines.append(f"  wrench gaps in: {', '.join(e.path.name for e in gappy)}")
-    jumpy = [e for e in eps if "device_time_jumps" in e.flags]
+    jumpy = [e for e in eps if any(c.time_jumps for c in e.channels)]
     if jumpy:
         lines.append(
-            "  device time jumped (a step of more than 3 periods between consecutive wrench samples) in: "
+            "  device time stepped more than 3 mean periods between consecutive wrench samples (a jump of "
+            "the F/T node's clock mapping; with a polled sensor, its host times) in: "
             + ", ".join(e.path.name for e in jumpy)
         )
     thin = [e for e in eps if e.underfilled_steps]

@@ -193,7 +193,7 @@ def test_gaps_duplicates_and_sensor_losses_are_counted_and_flagged(tmp_path: Pat
 
 def test_a_jump_of_the_device_time_is_flagged_and_shown(tmp_path: Path) -> None:
     """No sequence missing, but the device time of one sample steps 40 ms (the F/T node's clock mapping
-    jumped, issue 14): flagged device_time_jumps, and rig info shows the range of the steps."""
+    jumped, issue 14): rig info shows the range of the steps and names the episode."""
     from rig.recording import format_info, info
 
     w = EpisodeWriter(tmp_path / episode_filename(0), {})
@@ -205,9 +205,9 @@ def test_a_jump_of_the_device_time_is_flagged_and_shown(tmp_path: Path) -> None:
     stats = w.close()
     st = stats.streams["/ft/wrench"]
     assert (st.min_step_ns, st.max_step_ns) == (142_857, 142_857 + 40_000_000)
-    assert "device_time_jumps" in stats.flags and stats.gaps == {}
+    assert st.device_time_jumps and stats.gaps == {}
     text = format_info(info(tmp_path / episode_filename(0)))
-    assert "device time steps 0.14-40.14 ms" in text and "device time jumped" in text, text
+    assert "device time steps 0.14-40.14 ms" in text and "device time stepped more than 3" in text, text
     # the same when rig info reads every message (an unfinished file, or --verify)
     assert "device time steps 0.14-40.14 ms" in format_info(info(tmp_path, verify=True))
 
