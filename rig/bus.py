@@ -33,7 +33,7 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -457,13 +457,15 @@ def serve_owner(session: zenoh.Session, keys: Keys, device: str, info: ProcessIn
     return session.declare_queryable(key, on_query)
 
 
-def device_owners(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, ProcessInfo]:
-    """Which process serves each device of the rig that answers (``{device: ProcessInfo}``)."""
-    out: dict[str, ProcessInfo] = {}
+def _ask_all_devices(
+    session: zenoh.Session, keys: Keys, command: str, request: Any, answer_type: type, timeout_s: float
+) -> Iterator[tuple[str, Any]]:
+    """One wildcard query of ``command`` to every device of the rig: ``(device, decoded answer)`` for each
+    device that answered within ``timeout_s`` with an ``answer_type`` (other replies are skipped)."""
     replies = session.get(
-        keys.command("*", OWNER_COMMAND),
-        payload=encode(OwnerRequest(next_request_id())),
-        encoding=_encoding_for(OwnerRequest),
+        keys.command("*", command),
+        payload=encode(request),
+        encoding=_encoding_for(type(request)),
         timeout=timeout_s,
         target=zenoh.QueryTarget.ALL,
     )
@@ -471,12 +473,16 @@ def device_owners(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) ->
         if r.ok is None:
             continue
         try:
-            info = decode(ProcessInfo, r.ok.payload.to_bytes())
+            answer = decode(answer_type, r.ok.payload.to_bytes())
         except MessageError:
             continue
-        device = str(r.ok.key_expr)[len(keys.prefix) + 1 :].split("/", 1)[0]
-        out[device] = info
-    return out
+        yield str(r.ok.key_expr)[len(keys.prefix) + 1 :].split("/", 1)[0], answer
+
+
+def device_owners(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -> dict[str, ProcessInfo]:
+    """Which process serves each device of the rig that answers (``{device: ProcessInfo}``)."""
+    request = OwnerRequest(next_request_id())
+    return dict(_ask_all_devices(session, keys, OWNER_COMMAND, request, ProcessInfo, timeout_s))
 
 
 def describe_owners(owners: dict[str, ProcessInfo]) -> str:
@@ -496,20 +502,9 @@ def last_sequences(session: zenoh.Session, keys: Keys, timeout_s: float = 2.0) -
     answer within ``timeout_s`` (gone, or a device host of an older rig) is simply absent."""
     request = SequencesRequest(next_request_id())
     out: dict[str, int] = {}
-    replies = session.get(
-        keys.command("*", SEQUENCES_COMMAND),
-        payload=encode(request),
-        encoding=_encoding_for(SequencesRequest),
-        timeout=timeout_s,
-        target=zenoh.QueryTarget.ALL,
-    )
-    for r in replies:
-        if r.ok is None:
-            continue
-        try:
-            answer = decode(StreamSequences, r.ok.payload.to_bytes())
-        except MessageError:
-            continue
+    for _device, answer in _ask_all_devices(
+        session, keys, SEQUENCES_COMMAND, request, StreamSequences, timeout_s
+    ):
         for st in answer.streams:
             out[st.key] = max(out.get(st.key, 0), int(st.sequence))
     return out

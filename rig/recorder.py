@@ -263,18 +263,18 @@ class StreamStats:
 class EpisodeStats:
     """The outcome of one episode, returned by :meth:`EpisodeWriter.close` / :meth:`Recorder.end_episode`.
 
-        ``streams`` are the bus streams by topic, ``derived`` the counts of messages the recorder was handed
-        (``/steps``, ``/tf``, ...). ``flags``: ``wrench_gaps`` (a WrenchSample stream has envelope gaps),
-        ``wrench_sensor_gaps`` (samples with ``lost_before`` > 0), ``wrench_status_faults``, ``tail_lost``
-        (the stop handshake timed out; see ``tail_missing``), ``out_of_order``, ``unknown_schema``,
-        ``schema_changed`` (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``),
-        ``rejected_messages`` (derived messages or metadata the writer refused; see ``problems``),
-        ``multiple_publishers`` (a bus stream came from more than one publisher: see its ``publishers``),
-    ``wrench_underfilled`` (steps whose wrench window held too
-        few samples; ``step_flags`` counts the steps per ``StepRecord`` flag), ``refused_messages`` (bus messages
-        the bus layer refused, e.g. a bad envelope; ``refused`` counts them per topic, ``problems`` says why),
-        ``write_error``. ``max_lag_s`` is the longest a bus message waited between its arrival and its write (with
-        ``max_backlog``, the queue's peak length): a SIGKILL loses at most about that plus the flush interval.
+    ``streams`` are the bus streams by topic, ``derived`` the counts of messages the recorder was handed
+    (``/steps``, ``/tf``, ...). ``flags``: ``wrench_gaps`` (a WrenchSample stream has envelope gaps),
+    ``wrench_sensor_gaps`` (samples with ``lost_before`` > 0), ``wrench_status_faults``, ``tail_lost`` (the
+    stop handshake timed out; see ``tail_missing``), ``out_of_order``, ``unknown_schema``, ``schema_changed``
+    (a stream changed schema mid-episode; the new one went to ``<topic>@<schema>``), ``rejected_messages``
+    (derived messages or metadata the writer refused; see ``problems``), ``multiple_publishers`` (a bus stream
+    came from more than one publisher: see its ``publishers``), ``wrench_underfilled`` (steps whose wrench
+    window held too few samples; ``step_flags`` counts the steps per ``StepRecord`` flag),
+    ``refused_messages`` (bus messages the bus layer refused, e.g. a bad envelope; ``refused`` counts them per
+    topic, ``problems`` says why), ``write_error``. ``max_lag_s`` is the longest a bus message waited between
+    its arrival and its write (with ``max_backlog``, the queue's peak length): a SIGKILL loses at most about
+    that plus the flush interval.
     """
 
     path: Path
