@@ -6,12 +6,9 @@ of samples found missing just before each (``lost_before``), so gaps are never s
 
 Time stamps: the Net F/T sends no clock, but its ``ft_sequence`` advances at the configured sampling rate.
 With ``rate_hz`` given, ``header.stamp`` is the *device time* ``ft_sequence / rate + offset``, where the
-offset follows the smallest ``host receive time - ft_sequence / rate`` seen over the last seconds (the least
-delayed sample bounds the network and scheduling delay from above), carried along the fitted drift of the
-device clock and approached with a bounded slew (:class:`DeviceClock`). So samples that a busy host reads in
-a burst keep their true spacing, the stamps never jump (a sliding minimum that aged out used to move them
-16-127 ms at once, and an averaging window in that hole found no sample), and a 0.05 s averaging window
-holds the samples taken in those 0.05 s.
+offset is the smallest ``host receive time - ft_sequence / rate`` seen over the last seconds (the least
+delayed sample bounds the network and scheduling delay from above). So samples that a busy host reads in a
+burst keep their true spacing, and a 0.05 s averaging window holds the samples taken in those 0.05 s.
 Without ``rate_hz`` (a polled CAN box) the host receive time is used.
 """
 
@@ -96,39 +93,17 @@ class FTNode(DeviceNode):
 class DeviceClock:
     """Device time of a sensor that counts samples at a known rate (see the module docstring).
 
-    Each batch gives one observation: its least delayed sample's ``host_ns - seq * period`` (an upper bound
-    of the offset between the device counter and host time). Over the last ``window_s`` the estimator fits
-    the drift of those offsets per count (a least-squares slope, bounded by ``max_slew``) and takes as the
-    target offset the smallest observation carried forward along that drift, so an old minimum that ages
-    out of the window no longer makes the offset jump. The stamps then follow the target with a bounded
-    slew: consecutive samples are stamped ``period * (1 +- max_slew)`` apart, never less, never more, so
-    time neither jumps nor runs backwards while it converges on a less delayed sample or tracks a device
-    clock that runs fast or slow. A jump of the sequence backwards (a new stream) or by more than 10 s
-    restarts the estimate.
-
-    ``jumps`` counts the batches (once the drift is fitted, after 0.5 s) whose target moved by more than one
-    sample period from where the stamps were heading (a correction that was spread out instead of applied
-    at once); ``drift_ppm`` is the fitted drift of the offset against the count (a device clock that runs
-    1 % slow: +10000).
+    The offset is the minimum of ``host_ns - seq * period`` over a sliding window of ``window_s``; a jump of
+    the sequence backwards (a new stream) or a big jump forward restarts the estimate.
     """
 
-    def __init__(self, rate_hz: float, window_s: float = 2.0, max_slew: float = 0.05) -> None:
-        if not 0 < max_slew < 1:
-            raise ValueError(f"DeviceClock: max_slew must be in (0, 1), got {max_slew!r}")
+    def __init__(self, rate_hz: float, window_s: float = 2.0) -> None:
         self.period_ns = 1e9 / rate_hz
         self.window_ns = int(window_s * 1e9)
-        self.max_slew = float(max_slew)
-        # per batch: (host time, count, offset) of its least delayed sample
-        self._minima: list[tuple[int, int, float]] = []
+        self._minima: list[tuple[int, float]] = []  # (host time of the batch, batch minimum offset)
         self._unwrapped: int | None = None
         self._last_raw: int | None = None
-        self._last: tuple[int, float] | None = None  # (count, stamp) of the last stamped sample
-        self.jumps = 0
-        self.drift_ppm = 0.0
-
-    def _restart(self) -> None:
-        self._minima.clear()
-        self._last = None
+        self._last_stamp: int | None = None
 
     def _unwrap(self, seq: np.ndarray) -> np.ndarray:
         """uint32 sequence numbers -> a monotone int64 count; a backwards step or a jump of more than 10 s
@@ -147,25 +122,12 @@ class DeviceClock:
                 out[start:i] = base + np.cumsum(d[start:i])
                 base = int(out[i - 1])
             if i < len(raw):
-                self._restart()
+                self._minima.clear()
                 base = int(raw[i])
                 out[i] = base
                 start = i + 1
         self._unwrapped, self._last_raw = int(out[-1]), int(raw[-1])
         return out
-
-    def _drift(self) -> float | None:
-        """Fitted drift of the offset per count (ns), bounded by ``max_slew`` periods; None (not known yet)
-        while the window spans less than 0.5 s."""
-        if len(self._minima) < 3:
-            return None
-        k = np.array([c for _t, c, _o in self._minima], dtype=np.float64)
-        o = np.array([v for _t, _c, v in self._minima], dtype=np.float64)
-        if (k[-1] - k[0]) * self.period_ns < 0.5e9:
-            return None
-        slope = float(np.polyfit(k - k[0], o, 1)[0])
-        bound = 0.5 * self.max_slew * self.period_ns
-        return float(np.clip(slope, -bound, bound))
 
     def stamps(self, ft_sequence: np.ndarray, host_ns: np.ndarray) -> np.ndarray:
         if len(ft_sequence) == 0:
@@ -173,27 +135,13 @@ class DeviceClock:
         seq = self._unwrap(ft_sequence)
         host = np.asarray(host_ns, dtype=np.int64)
         offsets = host - seq * self.period_ns
-        i = int(np.argmin(offsets))
         now = int(host[-1])
-        self._minima.append((now, int(seq[i]), float(offsets[i])))
-        self._minima = [e for e in self._minima if now - e[0] <= self.window_ns]
-        fitted = self._drift()
-        drift = 0.0 if fitted is None else fitted
-        self.drift_ppm = drift / self.period_ns * 1e6
-        end = int(seq[-1])
-        target = min(o + drift * (end - c) for _t, c, o in self._minima)  # the offset at the batch's end
-        if self._last is None or end <= self._last[0]:
-            out = seq * self.period_ns + target
-        else:
-            k0, s0 = self._last
-            held = s0 - k0 * self.period_ns  # the offset the stamps have now
-            span = end - k0
-            if fitted is not None and abs(target - (held + drift * span)) > self.period_ns:
-                self.jumps += 1
-            # per count: the period, plus the change that reaches the target at the batch's end, bounded
-            step = self.period_ns + (target - held) / span
-            lo, hi = self.period_ns * (1 - self.max_slew), self.period_ns * (1 + self.max_slew)
-            step = min(max(step, lo), hi)
-            out = s0 + (seq - k0) * step
-        self._last = (end, float(out[-1]))
-        return np.round(out).astype(np.int64)
+        self._minima.append((now, float(offsets.min())))
+        self._minima = [(t, o) for t, o in self._minima if now - t <= self.window_ns]
+        offset = min(o for _t, o in self._minima)
+        out = np.round(seq * self.period_ns + offset).astype(np.int64)
+        # a less delayed sample can lower the offset: never let time run backwards across batches
+        if self._last_stamp is not None:
+            out = np.maximum(out, self._last_stamp + 1 + np.arange(len(out)))
+        self._last_stamp = int(out[-1])
+        return out
