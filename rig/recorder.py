@@ -161,6 +161,14 @@ def _stringify(data: Mapping[str, Any], what: str) -> dict[str, str]:
 
 
 # --- statistics -----------------------------------------------------------------------------------------
+def time_jumped(max_step_ns: int, first_ns: int, last_ns: int, count: int) -> bool:
+    """Whether the largest step between consecutive samples exceeds 3 mean periods of ``count`` samples
+    from ``first_ns`` to ``last_ns`` (fewer than 10 samples: never)."""
+    if count < 10 or last_ns <= first_ns:
+        return False
+    return max_step_ns > 3 * (last_ns - first_ns) / (count - 1)
+
+
 @dataclass
 class StreamStats:
     """What one recorded bus stream delivered during an episode.
@@ -240,10 +248,7 @@ class StreamStats:
     @property
     def device_time_jumps(self) -> bool:
         """A step of the device time of more than 3 mean periods between consecutive samples."""
-        if self.received < 10 or self.last_publish_ns <= self.first_publish_ns:
-            return False
-        period = (self.last_publish_ns - self.first_publish_ns) / (self.received - 1)
-        return self.max_step_ns > 3 * period
+        return time_jumped(self.max_step_ns, self.first_publish_ns, self.last_publish_ns, self.received)
 
     @property
     def dropped(self) -> int:
@@ -1572,6 +1577,7 @@ __all__ = [
     "new_session_dir",
     "software_versions",
     "static_frames_from_config",
+    "time_jumped",
     "topic_for_key",
     "write_session_yaml",
 ]

@@ -64,7 +64,7 @@ from rig.contract import (
 )
 from rig.errors import RecordingError, SchemaVersionError
 from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED, StepRecord
-from rig.recorder import McapChunkWriter, StreamStats, load_session
+from rig.recorder import McapChunkWriter, StreamStats, load_session, time_jumped
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -453,9 +453,9 @@ class ChannelSummary:
     @property
     def time_jumps(self) -> bool:
         """A device-time step of more than 3 mean periods between consecutive samples."""
-        if self.time_steps_ns is None or self.count < 10 or self.last_log_ns <= self.first_log_ns:
+        if self.time_steps_ns is None:
             return False
-        return self.time_steps_ns[1] > 3 * (self.last_log_ns - self.first_log_ns) / (self.count - 1)
+        return time_jumped(self.time_steps_ns[1], self.first_log_ns, self.last_log_ns, self.count)
 
 
 @dataclass
@@ -623,12 +623,17 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
                 len(st.publishers) or None,
-                (st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None,
+                _time_steps(st, ch),
             )
         else:
             first, last = ranges.get(ch.id, [0, 0])
             cs = ChannelSummary(topic, ch.schema_label, n, _rate(n, first, last), first, last)
         info.channels.append(cs)
+
+
+def _time_steps(st: StreamStats, ch: ChannelInfo) -> tuple[int, int] | None:
+    """A wrench stream's smallest and largest device-time step (None elsewhere, or when not recorded)."""
+    return (st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None
 
 
 def _is_wrench(ch: ChannelInfo) -> bool:
@@ -687,7 +692,7 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 st.missing if is_bus else None,
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
-                time_steps_ns=(st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None,
+                time_steps_ns=_time_steps(st, ch),
             )
         )
         if is_bus and _is_wrench(ch) and st.missing:
