@@ -37,13 +37,7 @@ def load_params(cls: type, name: str, overrides: dict[str, Any] | None = None, *
     raw = yaml.safe_load(path.read_text()) or {}
     raw.update(overrides or {})
     where = f"{name} ({source})" if source else name
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(raw) - fields)
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown protocol parameter(s) {unknown}{_did_you_mean(unknown, fields)}; "
-            f"known: {sorted(fields)}"
-        )
+    _refuse_unknown(cls, raw, f"{where}: unknown protocol parameter(s)")
     hints = typing.get_type_hints(cls)
     values = {}
     for key, value in raw.items():
@@ -77,18 +71,20 @@ def read_params_file(path: Path, cls: type, name: str) -> dict[str, Any]:
             f"--params {path}: must be a YAML mapping of {name} parameters (the keys of "
             f"protocols/{name}.yaml), got {type(raw).__name__}"
         )
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(raw) - fields)
-    if unknown:
-        raise ConfigError(
-            f"--params {path}: unknown {name} parameter(s) {unknown}{_did_you_mean(unknown, fields)}; "
-            f"known: {sorted(fields)}"
-        )
+    _refuse_unknown(cls, raw, f"--params {path}: unknown {name} parameter(s)")
     return dict(raw)
 
 
 def _tuples(v: Any) -> Any:
     return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def _refuse_unknown(cls: type, raw: dict, what: str) -> None:
+    """A :class:`ConfigError` naming the keys of ``raw`` that are no field of ``cls`` (``what`` leads)."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - fields)
+    if unknown:
+        raise ConfigError(f"{what} {unknown}{_did_you_mean(unknown, fields)}; known: {sorted(fields)}")
 
 
 def _did_you_mean(unknown: list[str], fields: set[str]) -> str:
