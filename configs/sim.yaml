@@ -36,6 +36,7 @@ devices:
     width: 516
     height: 386
     noise_mm: 0.2
+    timeout_s: 10.0  # seconds one scan may take (a ray cast on this CPU: 0.1-2 s idle)
 
 frames:
   # PhoXi pose in the base frame: 1.2 m from the work area (0.5, 0, 0.1), 20 deg to the side, 30 deg above.

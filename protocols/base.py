@@ -174,8 +174,24 @@ def settle_and_measure(ctx: EpisodeContext, settle_s: float, window_s: float) ->
     end = start + round(window_s * 1e9)
     times, wrenches = ctx.client.wrenches.window(start, end)
     ctx.monitor.check()
-    window = average_wrench(times, wrenches, start, window_s, rate_hz=ctx.client.ft_rate_hz)
+    window = average_wrench(
+        times,
+        wrenches,
+        start,
+        window_s,
+        min_samples=stalled_below(window_s, ctx.client.ft_rate_hz),
+        rate_hz=ctx.client.ft_rate_hz,
+    )
     return window, ctx.client.pose()
+
+
+def stalled_below(window_s: float, rate_hz: float | None) -> int:
+    """The fewest wrench samples a window may hold before the step is an error (a stalled stream), not just
+    ``underfilled``: 10, or half of what the sensor's rate puts in the window where that is fewer (a 10 ms
+    window at 1 kHz expects 10 samples, and one short of that is a flag, not an abort)."""
+    if rate_hz is None:
+        return 10
+    return max(1, min(10, int(0.5 * rate_hz * window_s)))
 
 
 def measure_step(

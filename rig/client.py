@@ -215,8 +215,11 @@ class RigClient:
         if not reply.ok:
             raise DeviceError(f"sim/mount {object_id}: {reply.message}")
 
-    def scan(self, timeout_s: float = 10.0) -> CloudScan:
-        """Trigger one scan and return its cloud with the wrist pose at scan time."""
+    def scan(self, timeout_s: float | None = None) -> CloudScan:
+        """Trigger one scan and return its cloud with the wrist pose at scan time. ``timeout_s``: how long
+        the scan may take (default: the scanner config's ``timeout_s``, or 10 s)."""
+        if timeout_s is None:
+            timeout_s = float(getattr(self.cfg.devices[self.scanner], "timeout_s", 10.0))
         before = self.pose()
         reply = self._call(self.scanner, "trigger", m.TriggerRequest(timeout_s=timeout_s), timeout_s + 5.0)
         if not reply.ok:

@@ -250,6 +250,9 @@ class SimScannerConfig(_Device):
     width: int = Field(516, ge=16, le=2064)
     height: int = Field(386, ge=16, le=1544)
     noise_mm: float = Field(0.2, ge=0)
+    #: Seconds one triggered scan may take before it is a timeout. The sim scan is a ray cast on this
+    #: machine's CPU (0.1-2 s idle): a loaded machine, such as a test run, can need more.
+    timeout_s: float = Field(10.0, gt=0)
 
 
 class GenTLScannerConfig(_Device):

@@ -207,11 +207,29 @@ class StreamStats:
     #: sequence missing is a jump of the device clock's mapping (flag ``device_time_jumps``).
     max_step_ns: int = 0
     min_step_ns: int = 0
+    #: The smallest and largest *stamp lag*, arrival (``log``) minus device time (``publish``), ns: how long
+    #: after the stamped instant a message reached the recorder. Negative: stamped after it arrived (a device
+    #: clock mapping ahead of the host's clock).
+    min_lag_ns: int = 0
+    max_lag_ns: int = 0
+    #: Sums for the least-squares slope of the stamp lag against arrival time (``clock_drift_ppm``).
+    lag_fit: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])
 
     def observe(self, seq: int, log_ns: int, pub_ns: int) -> None:
         if self.received == 0:
             self.first_log_ns, self.first_publish_ns = log_ns, pub_ns
             self.first_sequence = seq
+            self.min_lag_ns = self.max_lag_ns = log_ns - pub_ns
+        lag = log_ns - pub_ns
+        self.min_lag_ns = min(self.min_lag_ns, lag)
+        self.max_lag_ns = max(self.max_lag_ns, lag)
+        x, y = (log_ns - self.first_log_ns) * 1e-9, (lag - (self.first_log_ns - self.first_publish_ns)) * 1e-9
+        f = self.lag_fit
+        f[0] += 1.0
+        f[1] += x
+        f[2] += y
+        f[3] += x * x
+        f[4] += x * y
         self.received += 1
         prev_pub = self.last_publish_ns
         self.last_log_ns, self.last_publish_ns = log_ns, pub_ns
@@ -249,6 +267,17 @@ class StreamStats:
     def device_time_jumps(self) -> bool:
         """A step of the device time of more than 3 mean periods between consecutive samples."""
         return time_jumped(self.max_step_ns, self.first_publish_ns, self.last_publish_ns, self.received)
+
+    @property
+    def clock_drift_ppm(self) -> float | None:
+        """How fast the stamps drift from the recorder's clock, parts per million (the least-squares slope
+        of the stamp lag over arrival time; positive: the stamps fall behind). A device clock mapping that
+        tracks its device stays near 0 whatever the device's own drift; None over less than 1 s."""
+        n, sx, sy, sxx, sxy = self.lag_fit
+        if n < 10 or self.duration_s < 1.0:
+            return None
+        den = n * sxx - sx * sx
+        return None if den <= 0 else (n * sxy - sx * sy) / den * 1e6
 
     @property
     def dropped(self) -> int:

@@ -449,6 +449,10 @@ class ChannelSummary:
     publishers: int | None = None
     #: Wrench streams: the smallest and largest device-time step between consecutive samples (ns).
     time_steps_ns: tuple[int, int] | None = None
+    #: Wrench streams: the smallest and largest stamp lag, arrival minus device time (ns).
+    stamp_lag_ns: tuple[int, int] | None = None
+    #: Wrench streams: how fast the stamps drift from the recorder's clock (ppm; None under 1 s).
+    clock_drift_ppm: float | None = None
 
     @property
     def time_jumps(self) -> bool:
@@ -624,6 +628,7 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
                 st.lost_before_samples if _is_wrench(ch) else None,
                 len(st.publishers) or None,
                 _time_steps(st, ch),
+                *_clock(st, ch),
             )
         else:
             first, last = ranges.get(ch.id, [0, 0])
@@ -634,6 +639,19 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
 def _time_steps(st: StreamStats, ch: ChannelInfo) -> tuple[int, int] | None:
     """A wrench stream's smallest and largest device-time step (None elsewhere, or when not recorded)."""
     return (st.min_step_ns, st.max_step_ns) if _is_wrench(ch) and st.max_step_ns else None
+
+
+#: A wrench sample stamped this much after it reached the recorder is named in ``rig info`` (the device
+#: clock mapping can run ahead of arrivals by a fraction of a period while it catches up; never by this).
+STAMP_AHEAD_NS = 2_000_000
+
+
+def _clock(st: StreamStats, ch: ChannelInfo) -> tuple[tuple[int, int] | None, float | None]:
+    """A wrench stream's stamp lag range and clock drift (None, None elsewhere or when not recorded: an
+    episode recorded before the recorder kept them has all-zero lags)."""
+    if not _is_wrench(ch) or not st.received or st.lag_fit[0] == 0:
+        return None, None
+    return (st.min_lag_ns, st.max_lag_ns), st.clock_drift_ppm
 
 
 def _is_wrench(ch: ChannelInfo) -> bool:
@@ -693,6 +711,8 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
                 time_steps_ns=_time_steps(st, ch),
+                stamp_lag_ns=_clock(st, ch)[0],
+                clock_drift_ppm=_clock(st, ch)[1],
             )
         )
         if is_bus and _is_wrench(ch) and st.missing:
@@ -810,6 +830,11 @@ def format_info(report: InfoReport) -> str:
                 if c.time_steps_ns is not None:
                     lo, hi = (v / 1e6 for v in c.time_steps_ns)
                     extra += f", device time steps {lo:.2f}-{hi:.2f} ms"
+                if c.stamp_lag_ns is not None:
+                    lo, hi = (v / 1e6 for v in c.stamp_lag_ns)
+                    extra += f", stamp lag {lo:.2f}-{hi:.2f} ms"
+                if c.clock_drift_ppm is not None:
+                    extra += f", clock drift {c.clock_drift_ppm:+.0f} ppm"
                 if c.bytes is not None:
                     extra += f", {_fmt_size(c.bytes)}"
                 rate = _fmt_rate(c.rate_hz)
@@ -833,6 +858,15 @@ def format_info(report: InfoReport) -> str:
             "  device time stepped more than 3 mean periods between consecutive wrench samples (a jump of "
             "the F/T node's clock mapping; with a polled sensor, its host times) in: "
             + ", ".join(e.path.name for e in jumpy)
+        )
+    ahead = [
+        e for e in eps if any(c.stamp_lag_ns and c.stamp_lag_ns[0] < -STAMP_AHEAD_NS for c in e.channels)
+    ]
+    if ahead:
+        lines.append(
+            f"  wrench samples stamped more than {STAMP_AHEAD_NS / 1e6:g} ms after they reached the recorder "
+            "(the F/T node's device clock ran ahead of the host's; a stepped host clock?) in: "
+            + ", ".join(e.path.name for e in ahead)
         )
     thin = [e for e in eps if e.underfilled_steps]
     if thin:

@@ -33,6 +33,7 @@ def sim_config(tmp: Path, **safety) -> Path:
     """The default sim config on a free port (so tests never meet another rig up)."""
     raw = yaml.safe_load((repo_configs_dir() / "sim.yaml").read_text())
     raw["hosts"]["local"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+    raw["devices"]["scanner"]["timeout_s"] = 60.0  # a loaded test machine ray-casts slowly; not under test
     raw["safety"].update(safety)
     path = tmp / "sim.yaml"
     path.write_text(yaml.safe_dump(raw))

@@ -76,3 +76,19 @@ def test_an_underfilled_wrench_window_is_flagged_on_the_step(
     assert rec.flags.split(",") == (
         ["contact_lost", m.STEP_FLAG_WRENCH_UNDERFILLED] if flagged else ["contact_lost"]
     )
+
+
+def test_a_window_one_sample_short_is_a_flag_not_an_abort() -> None:
+    """The nominal scan's 10 ms windows at the sim's 1 kHz expect 10 samples: 9 (a sample on the window's
+    edge) must average and be flagged underfilled only below 80 %, not abort the episode as a stall."""
+    from protocols.base import stalled_below
+    from rig.processing import average_wrench
+
+    assert stalled_below(0.01, 1000.0) == 5
+    assert stalled_below(0.05, 7000.0) == 10
+    assert stalled_below(0.05, None) == 10
+    assert stalled_below(0.001, 100.0) == 1
+    t = 1_000_000 + np.arange(9, dtype=np.int64) * 1_000_000
+    w = np.ones((9, 6))
+    window = average_wrench(t, w, 1_000_000, 0.01, min_samples=stalled_below(0.01, 1000.0), rate_hz=1000.0)
+    assert window.count == 9 and not window.underfilled

@@ -51,6 +51,7 @@ def sim_rig(tmp_path: Path) -> Iterator[Path]:
     """A copy of the default sim config on a free port, with its devices up (one `rig up` for the test)."""
     raw = yaml.safe_load((repo_configs_dir() / "sim.yaml").read_text())
     raw["hosts"]["local"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+    raw["devices"]["scanner"]["timeout_s"] = 60.0  # a loaded test machine ray-casts slowly; not under test
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(yaml.safe_dump(raw))
     log = (tmp_path / "rig-up.log").open("w")

@@ -757,3 +757,30 @@ def test_flagged_steps_are_counted_in_the_episode(tmp_path: Path) -> None:
     assert "wrench_underfilled" in stats.flags
     end = read_episode(path).meta(META_EPISODE_END)
     assert end is not None and json.loads(end["step_flags"]) == {"contact_lost": 1, "wrench_underfilled": 2}
+
+
+def test_rig_info_shows_stamp_lag_and_clock_drift(tmp_path: Path) -> None:
+    """Three seconds of 1 kHz samples whose stamps fall behind the recorder's clock at 300 ppm (a device
+    clock mapping that does not track its device): rig info shows the stamp lag range and the drift; a
+    second episode stamped 5 ms after arrival is named."""
+    from rig.recording import format_info, info
+
+    def episode(index: int, lag_ns) -> None:
+        w = EpisodeWriter(tmp_path / episode_filename(index), {})
+        for seq in range(1, 3001):
+            raw = wrench_raw(seq)
+            dev = 1_700_000_000_000_000_000 + seq * 1_000_000
+            raw = dataclasses.replace(raw, device_time_ns=dev, recv_time_ns=dev + lag_ns(seq))
+            w.write_raw(raw)
+        w.close()
+
+    episode(0, lambda seq: 100_000 + seq * 300)  # 0.3 us more lag per 1 ms sample: 300 ppm
+    episode(1, lambda seq: -5_000_000)
+    rep = info(tmp_path)
+    (drifting,) = [c for c in rep.episodes[0].channels if c.topic == "/ft/wrench"]
+    assert drifting.stamp_lag_ns == (100_300, 1_000_000)
+    assert drifting.clock_drift_ppm is not None and abs(drifting.clock_drift_ppm - 300) < 1
+    text = format_info(rep)
+    assert "stamp lag 0.10-1.00 ms, clock drift +300 ppm" in text, text
+    assert "stamped more than 2 ms after they reached the recorder" in text and episode_filename(1) in text
+    assert "stamp lag 0.10-1.00 ms, clock drift +300 ppm" in format_info(info(tmp_path, verify=True))

@@ -261,7 +261,8 @@ class NetFTFaults:
     ``drop_every`` k > 0 drops records whose ``rdt_sequence`` is a multiple of k; ``drop``, ``duplicate``
     and ``reorder`` are sets of ``rdt_sequence`` numbers to drop, send twice, or send after their successor;
     ``status`` is OR-ed into every record's status word; ``malformed_xml`` serves a truncated calibration
-    document; ``xml_body`` (when not None) is served instead of the calibration document.
+    document; ``xml_body`` (when not None) is served instead of the calibration document; ``send_jitter_s``
+    delays each datagram by a random 0..``send_jitter_s`` s after it is due (seeded by the server's ``seed``).
     """
 
     drop_every: int = 0
@@ -271,6 +272,9 @@ class NetFTFaults:
     status: int = 0
     malformed_xml: bool = False
     xml_body: str | None = None
+    #: Network/scheduling jitter: each datagram goes out a uniform random 0..``send_jitter_s`` seconds after
+    #: it is due (its records keep their true instants), so arrival times scatter as on a busy network.
+    send_jitter_s: float = 0.0
 
 
 @dataclass
@@ -300,6 +304,9 @@ class SimNetFTServer:
         seed: seeds offset, drift and noise.
         buffer_size: records per datagram in buffered mode.
         faults: initial :class:`NetFTFaults`.
+        clock_error_ppm: how far the box's own sample clock runs from its nominal rate (parts per million;
+            +100 is a crystal 100 ppm slow: records are ``(1 + 100e-6) / rate_hz`` apart on the host's clock,
+            while ``ft_sequence`` still counts one per record), to test device-clock recovery.
     """
 
     def __init__(
@@ -321,6 +328,7 @@ class SimNetFTServer:
         seed: int = 0,
         buffer_size: int = 40,
         faults: NetFTFaults | None = None,
+        clock_error_ppm: float = 0.0,
     ) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 100_000):
             raise ValueError(f"rate_hz must be in (0, 100000], got {rate_hz}")
@@ -340,7 +348,12 @@ class SimNetFTServer:
             saturation_si=saturation_si,
             seed=seed,
         )
-        self._period_ns = 1e9 / self.rate_hz
+        if not (math.isfinite(clock_error_ppm) and abs(clock_error_ppm) <= 10_000):
+            raise ValueError(f"clock_error_ppm must be within +-10000, got {clock_error_ppm}")
+        self.clock_error_ppm = float(clock_error_ppm)
+        self._period_ns = 1e9 / self.rate_hz * (1.0 + self.clock_error_ppm * 1e-6)
+        self._jitter_rng = np.random.default_rng([seed, 0x6A17])
+        self._jitter_ns = 0  # the extra delay of the datagram now pending (NetFTFaults.send_jitter_s)
         self._stop = threading.Event()
         self._close_lock = threading.Lock()
         self._closed = False
@@ -586,7 +599,7 @@ class SimNetFTServer:
                     self._cond.notify_all()
                 return
             now = time.monotonic_ns()
-            ft_base = round((now - self.sensor.epoch_ns) * self.rate_hz * 1e-9)
+            ft_base = round((now - self.sensor.epoch_ns) / self._period_ns)
             if self._last_ft is not None:
                 ft_base = max(ft_base, self._last_ft + 1)
             self._stream = _Stream(
@@ -632,7 +645,7 @@ class SimNetFTServer:
         """Monotonic ns at which the next datagram of ``stream`` is due: when its last record is."""
         per_packet = self.buffer_size if stream.command == RdtCommand.START_BUFFERED else 1
         n = per_packet if stream.remaining is None else max(1, min(per_packet, stream.remaining))
-        return stream.start_ns + int((stream.produced + n - 1) * self._period_ns)
+        return stream.start_ns + int((stream.produced + n - 1) * self._period_ns) + self._jitter_ns
 
     def rdt_cpu_s(self) -> float | None:
         """CPU seconds the RDT thread (the streaming loop) has used, or None where the platform cannot
@@ -658,8 +671,10 @@ class SimNetFTServer:
             if n <= 0:
                 break
             last_due = stream.start_ns + int((stream.produced + n - 1) * self._period_ns)
-            if last_due > now:
+            if last_due + self._jitter_ns > now:
                 break
+            jitter = self.faults.send_jitter_s
+            self._jitter_ns = int(self._jitter_rng.uniform(0.0, jitter) * 1e9) if jitter > 0 else 0
             out: list[bytes] = []
             for _ in range(n):
                 out.extend(self._make_record(stream))
