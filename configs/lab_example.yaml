@@ -42,7 +42,8 @@ zenoh:
     root_ca: certs/ca.pem
     # certificate / private_key: left out, each host uses certs/<host>.pem and certs/<host>.key of the host
     # rig runs as (rig up --host NAME, or RIG_HOST=NAME for rig collect/devices), so one file serves all.
-  # true: accept endpoints on the network without TLS (refused otherwise). Leave false with tls set.
+  # true: accept endpoints on the network without TLS, or tls without access_control (both refused
+  # otherwise: any computer on the network, or any host with a certificate, could command the arm).
   insecure: false
   # Access control (needs tls): only these hosts (certificate common names) may send commands to the arm
   # (rig/<rig>/arm/move, stop, ...). Every host of the rig may still read every stream.

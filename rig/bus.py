@@ -42,7 +42,7 @@ import zenoh
 
 from rig.cdr import decode, encode, schema_of
 from rig.config import RigConfig
-from rig.errors import BusError, BusTimeoutError, MessageError
+from rig.errors import BusError, BusTimeoutError, LinkLostError, MessageError
 from rig.messages import (
     REPLY_CODES,
     CommandReply,
@@ -152,9 +152,8 @@ def session_config(
             host_devices: dict[str, list[str]] = {cn: [] for cn in names.values()}
             for dev_name, dev in cfg.devices.items():
                 host_devices[names[dev.host]].append(dev_name)
-            if cfg.is_simulated or any(d.backend == "sim" for d in cfg.devices.values()):  # type: ignore[attr-defined]
-                for devs in host_devices.values():
-                    devs.append("sim")
+            if cfg.sim_host is not None:  # only the host that runs the sim world writes rig/<rig>/sim/**
+                host_devices[names[cfg.sim_host]].append("sim")
             arms = [n for n, d in cfg.devices.items() if d.kind == "arm"]  # type: ignore[attr-defined]
             _merge(
                 conf,
@@ -210,6 +209,40 @@ def open_session(
     """Open a Zenoh session for this rig (see :func:`session_config`)."""
     conf = session_config(cfg, host, listen=listen, connect=connect)
     return open_raw_session(conf)
+
+
+def tool_host(cfg: RigConfig, host: str | None = None) -> str | None:
+    """The rig host a tool (``rig collect``, ``rig devices``) runs on: ``host`` (``--host``), else
+    ``$RIG_HOST``, else None (a tool of a single-machine rig). A name the config does not know is an error."""
+    who = host or os.environ.get("RIG_HOST") or None
+    if who is not None and who not in cfg.hosts:
+        origin = "--host" if host else "RIG_HOST"
+        raise BusError(
+            f"{origin} {who!r} is not a host of {cfg.source or 'the rig config'}: {', '.join(cfg.hosts)}"
+        )
+    return who
+
+
+def tool_session_config(cfg: RigConfig, host: str | None = None) -> dict[str, Any]:
+    """The Zenoh configuration of a tool on rig host ``host`` (see :func:`tool_host`), with that host's
+    certificate.
+
+    A host that runs no device (the workstation of a lab) listens on its own ``listen:`` endpoints, where
+    the other hosts dial in, and dials them. A host whose devices ``rig up`` serves already holds those
+    endpoints, so the tool listens on an ephemeral loopback port and dials every host, its own included.
+    Without a host: an ephemeral loopback listener that dials every host (a single-machine rig)."""
+    who = tool_host(cfg, host)
+    if who is None:
+        return session_config(cfg)
+    if any(d.host == who for d in cfg.devices.values()):
+        everyone = [ep for h in cfg.hosts.values() for ep in h.listen]
+        return session_config(cfg, who, listen=[_ephemeral_for(cfg)], connect=everyone)
+    return session_config(cfg, who)
+
+
+def open_tool_session(cfg: RigConfig, host: str | None = None) -> zenoh.Session:
+    """Open the session of a tool on rig host ``host`` (:func:`tool_session_config`)."""
+    return open_raw_session(tool_session_config(cfg, host))
 
 
 def open_raw_session(conf: dict[str, Any]) -> zenoh.Session:
@@ -519,8 +552,52 @@ def next_request_id() -> int:
         return next(_request_ids)
 
 
-def call(session: zenoh.Session, key: str, request: Any, timeout_s: float = 5.0) -> CommandReply:
-    """Send a command request and wait for its reply. Raises :class:`BusTimeoutError` with no reply."""
+class Interrupt:
+    """Set once, with a reason, to stop every :func:`call` waiting with it (e.g. the link to a host is lost:
+    a command to that host's devices can no longer be answered, so it must not wait out its timeout)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str) -> None:
+        if not self.event.is_set():
+            self.reason = reason
+            self.event.set()
+
+    def clear(self) -> None:
+        self.reason = ""
+        self.event.clear()
+
+
+def _replies(handler: Any, interrupt: Interrupt | None) -> Iterator[Any]:
+    """The replies of a query; with ``interrupt``, polled every 20 ms so that setting it ends the wait."""
+    if interrupt is None:
+        yield from handler
+        return
+    while True:
+        try:
+            r = handler.try_recv()
+        except zenoh.ZError:  # "channel is empty and closed": the query is finished
+            return
+        if r is not None:
+            yield r
+        elif interrupt.event.wait(0.02):
+            raise LinkLostError(interrupt.reason)
+
+
+def call(
+    session: zenoh.Session,
+    key: str,
+    request: Any,
+    timeout_s: float = 5.0,
+    *,
+    interrupt: Interrupt | None = None,
+) -> CommandReply:
+    """Send a command request and wait for its reply. Raises :class:`BusTimeoutError` with no reply, and
+    :class:`~rig.errors.LinkLostError` (with its reason) as soon as ``interrupt`` is set."""
+    if interrupt is not None and interrupt.event.is_set():
+        raise LinkLostError(interrupt.reason)
     if getattr(request, "request_id", 1) == 0:
         request.request_id = next_request_id()
     replies = session.get(
@@ -530,7 +607,7 @@ def call(session: zenoh.Session, key: str, request: Any, timeout_s: float = 5.0)
         timeout=timeout_s,
         target=zenoh.QueryTarget.ALL,
     )
-    for r in replies:
+    for r in _replies(replies, interrupt):
         if r.ok is not None:
             return decode(CommandReply, r.ok.payload.to_bytes())
         text = r.err.payload.to_string()

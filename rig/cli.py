@@ -37,6 +37,14 @@ RigOption = Annotated[
         "--rig", help="Rig config file (default: $RIG_CONFIG or configs/sim.yaml).", show_default=False
     ),
 ]
+HostOption = Annotated[
+    str | None,
+    typer.Option(
+        "--host",
+        help="The rig host this machine is (default: $RIG_HOST): its certificate and listen: endpoints.",
+        show_default=False,
+    ),
+]
 
 
 def _version(value: bool) -> None:
@@ -155,6 +163,7 @@ def collect_cmd(
             "protocol's defaults; --episodes, --steps and --split override the file.",
         ),
     ] = None,
+    host: HostOption = None,
 ) -> None:
     """Run a protocol on the rig and record it (one MCAP file per episode).
 
@@ -174,6 +183,7 @@ def collect_cmd(
         resume=resume,
         split=split,
         params=params,
+        host=host,
     )
     done = [e for e in result.episodes if not e["aborted"]]
     typer.echo(
@@ -399,6 +409,7 @@ def info_cmd(
 def devices(
     rig: RigOption = None,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for answers.")] = 1.0,
+    host: HostOption = None,
 ) -> None:
     """List the devices of the rig that are alive on the bus.
 
@@ -409,7 +420,7 @@ def devices(
 
     cfg = load_config(rig)
     keys = bus.Keys(cfg.rig.name)
-    session = bus.open_session(cfg)
+    session = bus.open_tool_session(cfg, host)
     try:
         alive = bus.alive_devices(session, keys, timeout_s=timeout)
     finally:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,6 +105,10 @@ class RigClient:
         #: The F/T device's configured sample rate (Hz), or None if its config has none.
         self.ft_rate_hz: float | None = getattr(cfg.devices[self.ft], "rate_hz", None)
         self.wrenches = WrenchBuffer()
+        #: Set (with the reason) when the link to a rig host is lost: every command waiting ends at once with
+        #: :class:`~rig.errors.LinkLostError` instead of waiting out its timeout (``rig collect`` sets it
+        #: from the devices' liveliness; :func:`link_lost_reason` words it).
+        self.link = bus.Interrupt()
         self._state_cond = threading.Condition()
         self._state: m.ArmState | None = None
         self._clouds: dict[int, bus.RawMessage] = {}
@@ -170,7 +175,11 @@ class RigClient:
     ) -> m.CommandReply:
         try:
             return bus.call(
-                self.session, self.keys.command(device, command), request, timeout_s or self.timeout
+                self.session,
+                self.keys.command(device, command),
+                request,
+                timeout_s or self.timeout,
+                interrupt=self.link,
             )
         except BusTimeoutError as err:
             raise DeviceTimeoutError(f"{device}/{command}: {err}") from err
@@ -228,6 +237,21 @@ class RigClient:
                 )
             raw = self._clouds[reply.sequence]
         return CloudScan(raw.decode(m.PointCloud2), raw, before)
+
+
+def link_lost_reason(cfg: RigConfig, gone: Iterable[str]) -> str:
+    """Why commands stopped: which hosts' devices left the bus, e.g. ``lost the link to host 'rt-pc' (arm,
+    ft left the bus: their liveliness ended, as when the network link is cut for longer than Zenoh's lease
+    or rig up stops there)``."""
+    by_host: dict[str, list[str]] = {}
+    for dev in sorted(set(gone)):
+        host = cfg.devices[dev].host if dev in cfg.devices else "?"
+        by_host.setdefault(host, []).append(dev)
+    hosts = ", ".join(f"host {h!r} ({', '.join(d)})" for h, d in sorted(by_host.items()))
+    return (
+        f"lost the link to {hosts}: the devices' liveliness ended, as when the network link is cut for "
+        "longer than Zenoh's lease (10 s) or `rig up` stopped there"
+    )
 
 
 def _only(cfg: RigConfig, kind: str) -> str:

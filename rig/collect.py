@@ -42,13 +42,14 @@ from protocols import get_protocol
 from protocols.base import EpisodeContext, Protocol
 from rig import __version__, bus
 from rig import messages as m
-from rig.client import RigClient, SafetyMonitor
+from rig.client import RigClient, SafetyMonitor, link_lost_reason
 from rig.config import RigConfig, load_config
 from rig.contract import session_protocol
 from rig.errors import (
     BusTimeoutError,
     ConfigError,
     DeviceError,
+    LinkLostError,
     RecordingError,
     RetractFailedError,
     RigError,
@@ -290,16 +291,21 @@ def collect(
     resume: Path | None = None,
     split: str | None = None,
     params: Path | None = None,
+    host: str | None = None,
     progress: bool = True,
     say=print,
 ) -> CollectResult:
     """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input.
+
+    ``host``: the rig host this runs on (``--host``; default ``$RIG_HOST``), whose certificate and
+    ``listen:`` endpoints the session uses (:func:`rig.bus.open_tool_session`).
 
     Protocol parameters: ``protocols/<name>.yaml``'s defaults, then the ``params`` YAML file (``--params``,
     the same keys), then ``episodes``/``steps``/``split``; the result is recorded in session.yaml."""
     from protocols.base import read_params_file
 
     cfg = load_config(rig)
+    bus.tool_host(cfg, host)  # an unknown --host is a clear error before anything starts
     cls = get_protocol(protocol_name)
     flags = {k: v for k, v in {"episodes": episodes, "steps": steps, "split": split}.items() if v is not None}
     known = {f.name for f in dataclasses.fields(cls.Params)}
@@ -316,7 +322,7 @@ def collect(
         out = session_dir.parent
     n_episodes = protocol.params.episodes
 
-    session = bus.open_session(cfg)
+    session = bus.open_tool_session(cfg, host)
     stop = threading.Event()
     previous = signal.getsignal(signal.SIGINT)
     if threading.current_thread() is threading.main_thread():
@@ -482,6 +488,7 @@ def _run_session(
     def on_change(device: str, alive: bool) -> None:
         if not alive:
             vanished.append(device)
+            client.link.set(link_lost_reason(cfg, vanished))  # a command waiting on that host stops now
         if previous_cb:
             previous_cb(device, alive)
 
@@ -526,7 +533,7 @@ def _run_session(
                 bar.update(1)
                 bar.set_postfix_str(f"ep {_episode} step {step} {note} | {rates(recorder.live())}")
                 if vanished:
-                    raise DeviceError(f"device {', '.join(sorted(set(vanished)))} vanished mid-episode")
+                    raise LinkLostError(link_lost_reason(cfg, vanished))
                 doubled = recorder.live().multiple_publishers
                 if doubled:
                     raise DeviceError(

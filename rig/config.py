@@ -151,8 +151,9 @@ class ZenohConfig(_Model):
     shm_pool_mib: int = Field(256, ge=16, le=4096)
     tls: TlsConfig | None = None
     access_control: AccessControlConfig | None = None
-    #: Accept listening on a network address (not loopback) without TLS. Off: such a config is refused,
-    #: since any computer on that network could join the bus and command the arm (docs/lab_network.md).
+    #: Accept listening on a network address (not loopback) without TLS, or TLS without access control. Off:
+    #: such a config is refused, since any computer on that network (or any host with a certificate of the
+    #: rig's CA) could join the bus and command the arm (docs/lab_network.md).
     insecure: bool = False
 
     @model_validator(mode="after")
@@ -161,8 +162,19 @@ class ZenohConfig(_Model):
             raise ValueError(
                 "access_control identifies hosts by their TLS certificate: configure zenoh.tls too"
             )
-        if self.insecure and self.tls is not None:
-            raise ValueError("insecure: true is for a network without TLS; remove it (zenoh.tls is set)")
+        guarded = self.access_control is not None and self.access_control.enabled
+        if self.insecure and self.tls is not None and guarded:
+            raise ValueError(
+                "insecure: true accepts a network without TLS or without access control; this config has "
+                "both (zenoh.tls and zenoh.access_control are set): remove it"
+            )
+        if self.tls is not None and not guarded and not self.insecure:
+            raise ValueError(
+                "zenoh.tls without zenoh.access_control lets every host with a certificate of this CA "
+                "command the arm, and a process holding one forwards other hosts' commands to it: set "
+                "zenoh.access_control.command_hosts (docs/lab_network.md), or zenoh.insecure: true to accept "
+                "that on a network you trust"
+            )
         return self
 
 
@@ -449,6 +461,19 @@ class RigConfig(_Model):
                     ("devices", name, "host"),
                     f"names host {dev.host!r}, which is not under hosts: ({', '.join(self.hosts)})",
                 )
+        sim_hosts: dict[str, list[str]] = {}
+        for name, dev in self.devices.items():
+            if dev.backend == "sim":  # type: ignore[attr-defined]
+                sim_hosts.setdefault(dev.host, []).append(name)
+        if len(sim_hosts) > 1:
+            where = "; ".join(f"{', '.join(devs)} on {host!r}" for host, devs in sim_hosts.items())
+            first = next(n for devs in sim_hosts.values() for n in devs[:1])
+            raise _FieldError(
+                ("devices", next(iter(list(sim_hosts.values())[1])), "host"),
+                f"the sim devices are split across hosts ({where}), but the simulated world is one process: "
+                f"each host would simulate its own world, and a scanner there never sees the arm move. Put "
+                f"every sim device on one host (e.g. host: {self.devices[first].host})",
+            )
         acl = self.zenoh.access_control
         if acl is not None:
             names = {h.certificate_name or n for n, h in self.hosts.items()}
@@ -510,6 +535,11 @@ class RigConfig(_Model):
             return self.safety.auto_recover
         arms = self.devices_of("arm")
         return bool(arms) and all(d.backend == "sim" for d in arms.values())  # type: ignore[attr-defined]
+
+    @property
+    def sim_host(self) -> str | None:
+        """The host that runs the simulated world (the one host of the sim devices), or None."""
+        return next((d.host for d in self.devices.values() if d.backend == "sim"), None)  # type: ignore[attr-defined]
 
     @property
     def is_simulated(self) -> bool:

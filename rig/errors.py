@@ -55,6 +55,10 @@ class DeviceTimeoutError(DeviceError, TimeoutError):
     """A device did not answer in time."""
 
 
+class LinkLostError(DeviceError):
+    """The bus link to a rig host was lost (its devices' liveliness ended): what was waiting on them stops."""
+
+
 class MissingExtraError(DeviceError, ImportError):
     """A device backend needs an optional dependency that is not installed."""
 

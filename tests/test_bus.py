@@ -212,6 +212,19 @@ def test_free_port_helper_gives_distinct_ports() -> None:
     assert free_port() > 0
 
 
+def wait_queryable(session, key: str, timeout: float = 10.0) -> None:
+    """Until ``session`` knows a queryable on ``key`` (a query sent before that finds none and returns at
+    once; zenoh-python has no event to await, so poll its matching status)."""
+    querier = session.declare_querier(key)
+    try:
+        deadline = time.monotonic() + timeout
+        while not querier.matching_status.matching:
+            assert time.monotonic() < deadline, f"no queryable on {key} within {timeout} s"
+            time.sleep(0.01)
+    finally:
+        querier.undeclare()
+
+
 def test_the_stop_handshake_reports_each_streams_last_sequence(peers) -> None:
     device, tool, keys = peers
     ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
@@ -221,6 +234,8 @@ def test_the_stop_handshake_reports_each_streams_last_sequence(peers) -> None:
         bus.serve_sequences(device, keys, "arm", [arm]),
     ]
     try:
+        for dev in ("ft", "arm"):  # the handshake asks the nodes the tool knows of: wait until it knows both
+            wait_queryable(tool, keys.command(dev, bus.SEQUENCES_COMMAND))
         for _ in range(17):
             ft.publish(m.WrenchSample())
         for _ in range(3):
@@ -254,6 +269,63 @@ def test_a_command_answered_too_late_is_a_timeout(peers) -> None:
     try:
         with pytest.raises(bus.BusTimeoutError, match=r"did not answer within 0\.3 s"):
             bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 0.3)
+    finally:
+        release.set()
+        q.undeclare()
+
+
+def test_a_tool_uses_its_hosts_certificate_and_endpoints(monkeypatch) -> None:
+    """Issue 14 item 4: `rig collect --host ws` / `rig devices --host ws` (or RIG_HOST) listen on the
+    workstation's own endpoints and dial the device hosts; on a host whose devices `rig up` serves (and
+    whose endpoints it holds) the tool dials every host, its own included; an unknown host is an error."""
+    raw = minimal_raw_config()
+    raw["hosts"] = {"rt-pc": {"listen": ["tcp/10.1.0.2:7447"]}, "ws": {"listen": ["tcp/10.1.0.4:7447"]}}
+    raw["devices"] = {"arm": {"kind": "arm", "backend": "sim", "host": "rt-pc"}}
+    raw["zenoh"] = {"insecure": True}
+    cfg = parse_config(raw)
+    monkeypatch.delenv("RIG_HOST", raising=False)
+    ws = bus.tool_session_config(cfg, "ws")
+    assert ws["listen"]["endpoints"] == ["tcp/10.1.0.4:7447"]
+    assert ws["connect"]["endpoints"] == ["tcp/10.1.0.2:7447"]
+    rt = bus.tool_session_config(cfg, "rt-pc")
+    assert rt["listen"]["endpoints"][0].startswith("tcp/127.0.0.1:")
+    assert sorted(rt["connect"]["endpoints"]) == ["tcp/10.1.0.2:7447", "tcp/10.1.0.4:7447"]
+    monkeypatch.setenv("RIG_HOST", "ws")
+    assert bus.tool_session_config(cfg)["listen"]["endpoints"] == ["tcp/10.1.0.4:7447"]
+    monkeypatch.setenv("RIG_HOST", "ws-2")
+    with pytest.raises(bus.BusError, match=r"RIG_HOST 'ws-2' is not a host of .*rt-pc, ws"):
+        bus.tool_session_config(cfg)
+    with pytest.raises(bus.BusError, match="--host 'nope' is not a host"):
+        bus.tool_session_config(cfg, "nope")
+
+
+def test_a_lost_link_ends_a_waiting_command_at_once(peers) -> None:
+    """A command waiting on a device whose host left the bus ends with LinkLostError and its reason as soon
+    as the interrupt is set, not after its timeout."""
+    from rig.errors import LinkLostError
+
+    device, tool, keys = peers
+    release = threading.Event()
+    lost = bus.Interrupt()
+
+    def stuck(req: m.StopRequest) -> m.CommandReply:
+        lost.set("lost the link to host 'rt-pc' (arm)")  # the query arrived; now the host drops off
+        release.wait(30)
+        return bus.reply(req.request_id)
+
+    q = bus.serve_command(device, keys.command("arm", "stop"), m.StopRequest, stuck)
+    querier = tool.declare_querier(keys.command("arm", "stop"))
+    deadline = time.monotonic() + 10
+    while not querier.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)  # until the tool knows the queryable (no event to await in zenoh-python)
+    querier.undeclare()
+    try:
+        start = time.monotonic()
+        with pytest.raises(LinkLostError, match=r"lost the link to host 'rt-pc' \(arm\)"):
+            bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 30.0, interrupt=lost)
+        assert time.monotonic() - start < 20, "waited out the timeout"
+        with pytest.raises(LinkLostError):  # once set, a new command is refused at once
+            bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 30.0, interrupt=lost)
     finally:
         release.set()
         q.undeclare()

@@ -93,6 +93,41 @@ def test_spatula_table_two_episodes_read_back(nominal_dir: Path, tmp_path: Path)
             assert s.in_contact, f"contact lost at step {s.step}"
 
 
+def test_a_lost_link_aborts_the_step_and_names_the_host(
+    nominal_dir: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """Issue 14 item 4: the arm's host drops off the bus mid-episode (its liveliness token ends, as when the
+    link is cut past Zenoh's lease): the command in flight ends at once, and the episode is aborted, closed
+    and readable, with a reason that says the link to host 'local' (arm) was lost, not a command timeout."""
+    from drivers.host import DeviceHost
+    from rig.client import RigClient
+    from rig.config import load_config
+    from rig.errors import DeviceError
+
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg_path = sim_config(tmp_path)
+    plain = RigClient.move_to
+    moves: list[float] = []
+    with DeviceHost(load_config(cfg_path), seed=0) as dh:
+        arm = next(n for n in dh.nodes if n.device == "arm")
+
+        def cut_on_third_move(self, *a, **k):
+            moves.append(time.monotonic())
+            if len(moves) == 3:
+                arm._token.undeclare()  # the arm's host leaves the bus
+                arm._token = None
+                assert self.link.event.wait(15), "collect never learned that the arm's liveliness ended"
+            return plain(self, *a, **k)
+
+        monkeypatch.setattr(RigClient, "move_to", cut_on_third_move)
+        with pytest.raises(DeviceError, match=r"lost the link to host 'local' \(arm\)"):
+            collect("spatula_table", rig=cfg_path, episodes=2, steps=3, out=out, progress=False, say=quiet)
+    (f,) = sorted(out.glob("*spatula_table*/episode_*.mcap"))  # the run stopped after the first episode
+    assert episode_state(f) == "aborted"
+    end = read_episode(f).meta("episode_end")
+    assert "lost the link to host 'local' (arm)" in end["reason"] and "no reply within" not in end["reason"]
+
+
 def test_every_published_sequence_is_recorded_or_counted(
     nominal_dir: Path, tmp_path: Path, monkeypatch
 ) -> None:

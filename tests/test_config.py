@@ -99,7 +99,7 @@ def test_tls_needs_tls_endpoints_and_tls_endpoints_need_tls(tmp_path: Path) -> N
     raw = yaml.safe_load((repo_configs_dir() / "lab_example.yaml").read_text())
     raw["zenoh"]["insecure"] = True
     (tmp_path / "both.yaml").write_text(yaml.safe_dump(raw))
-    with pytest.raises(ConfigError, match="insecure: true is for a network without TLS"):
+    with pytest.raises(ConfigError, match="insecure: true accepts a network without TLS or without access"):
         load_config(tmp_path / "both.yaml")
 
 
@@ -205,10 +205,30 @@ def test_missing_referenced_file(tmp_path: Path) -> None:
 def test_missing_tls_file(tmp_path: Path) -> None:
     raw = minimal_raw_config()
     (tmp_path / "ca.pem").write_text("x")
-    raw["zenoh"] = {"tls": {"root_ca": "ca.pem", "certificate": "host.pem", "private_key": "host.key"}}
+    raw["zenoh"] = {
+        "tls": {"root_ca": "ca.pem", "certificate": "host.pem", "private_key": "host.key"},
+        "access_control": {"command_hosts": ["local"]},
+    }
     check_error(
         tmp_path, raw, "zenoh.tls.certificate", "does not exist", "Make the certificates with `rig bus certs"
     )
+
+
+def test_tls_without_access_control_needs_insecure(tmp_path: Path) -> None:
+    """Issue 14 item 5: a command certificate without the rules lets any host with a rig certificate
+    command the arm; the config must say zenoh.insecure: true to accept that."""
+    raw = minimal_raw_config()
+    for name in ("ca.pem", "host.pem", "host.key"):
+        (tmp_path / name).write_text("x")
+    raw["zenoh"] = {"tls": {"root_ca": "ca.pem", "certificate": "host.pem", "private_key": "host.key"}}
+    check_error(tmp_path, raw, "zenoh", "without zenoh.access_control", "zenoh.insecure: true")
+    raw["zenoh"]["access_control"] = {"enabled": False, "command_hosts": ["local"]}
+    check_error(tmp_path, raw, "zenoh", "without zenoh.access_control")
+    raw["zenoh"]["insecure"] = True
+    raw["hosts"]["local"]["listen"] = ["tls/127.0.0.1:17999"]
+    assert load_config(write(tmp_path, raw)).zenoh.insecure
+    raw["zenoh"]["access_control"]["enabled"] = True
+    check_error(tmp_path, raw, "zenoh", "insecure: true accepts", "remove it")
 
 
 def test_referenced_file_relative_to_the_config(tmp_path: Path) -> None:

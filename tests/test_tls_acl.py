@@ -665,3 +665,58 @@ def test_rig_config_with_tls_and_acl_builds_a_checked_session_config(tmp_path) -
     (certs / "ws.key").write_text("not a key")
     with pytest.raises(_ConfigError, match=r"zenoh\.tls\.private_key"):
         _bus.session_config(cfg, "ws")
+
+
+def test_only_the_sim_world_host_may_write_sim_keys(tmp_path) -> None:
+    """Issue 14 item 5: the `sim` pseudo-device (rig/<rig>/sim/**: mount, truth) is allowed to the host that
+    runs the sim world only, so a read-only host can neither answer sim/mount nor publish sim/truth; and sim
+    devices split across hosts (two worlds) are refused by the config."""
+    import yaml as _yaml
+
+    from rig import bus as _bus
+    from rig.config import load_config
+    from rig.errors import ConfigError as _ConfigError
+    from rig.tls import make_lab_certificates
+    from tests.support import minimal_raw_config
+
+    make_lab_certificates(tmp_path / "certs", {h: ["127.0.0.1"] for h in ("rt-pc", "ws", "viewer")})
+    raw = minimal_raw_config("lab")
+    raw["hosts"] = {
+        h: {"listen": [f"tls/127.0.0.1:{17450 + i}"]} for i, h in enumerate(("rt-pc", "ws", "viewer"))
+    }
+    raw["devices"] = {
+        "arm": {"kind": "arm", "backend": "sim", "host": "rt-pc"},
+        "ft": {"kind": "ft", "backend": "sim", "host": "rt-pc"},
+        "scanner": {"kind": "scanner", "backend": "sim", "host": "rt-pc"},
+    }
+    raw["zenoh"] = {"tls": {"root_ca": "certs/ca.pem"}, "access_control": {"command_hosts": ["rt-pc", "ws"]}}
+    path = tmp_path / "lab.yaml"
+    path.write_text(_yaml.safe_dump(raw))
+    cfg = load_config(path)
+    assert cfg.sim_host == "rt-pc"
+    acl = _bus.session_config(cfg, "viewer")["access_control"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    viewer_policies = [
+        p
+        for p in acl["policies"]
+        if any("viewer" in s["cert_common_names"] for s in acl["subjects"] if s["id"] in p["subjects"])
+    ]
+    viewer_allows = [
+        rules[r]
+        for p in viewer_policies
+        for r in p["rules"]
+        if rules[r]["permission"] == "allow" and "ingress" in rules[r]["flows"]
+    ]
+    written = {
+        k
+        for r in viewer_allows
+        if {"put", "declare_queryable", "liveliness_token"} & set(r["messages"])
+        for k in r["key_exprs"]
+    }
+    assert not any("sim" in k or k == "**" for k in written), written
+    raw["devices"]["scanner"]["host"] = "viewer"
+    path.write_text(_yaml.safe_dump(raw))
+    with pytest.raises(
+        _ConfigError, match=r"sim devices are split across hosts.*simulated world is one process"
+    ):
+        load_config(path)
