@@ -168,6 +168,9 @@ safety:
   max_tilt_rad: 1.4
   # How far to retract upward (m) after a violation (at most max_step_m).
   retract_m: 0.05
+  # The arm's host enforces these limits itself (drivers/arm/guard.py), from the F/T node on the same host:
+  # during a motion its F/T stream may be at most this old (s), or the motion stops.
+  ft_max_age_s: 0.05
   # After a violation: continue with the next episode, or exit. A retract that is refused or fails always
   # stops the run.
   on_violation: exit

@@ -77,6 +77,9 @@ safety:
   # down); the nominal scan's steepest views tilt 1.2 rad.
   max_tilt_rad: 1.4
   retract_m: 0.05
+  # During a motion the F/T stream on the arm's host may be this old at most (s), or the motion stops. The
+  # sim box shares this machine's CPUs with everything else (a test run, training): 0.05 on a real rig.
+  ft_max_age_s: 0.25
   on_violation: continue
   # The sim arm recovers from a reflex by itself before the retract (a real arm's default is off).
   auto_recover: true

@@ -151,6 +151,10 @@ class DeviceHost:
         self.nodes: list[DeviceNode] = []
         self.world: Any = None
         self._closers: list[Callable[[], None]] = []
+        #: What ``rig up`` must tell the operator (e.g. an arm whose limits cannot be enforced here).
+        self.warnings: list[str] = []
+        #: The simulated Net F/T boxes of sim F/T devices, by device name (tests inject faults through them).
+        self.sim_ft_servers: dict[str, Any] = {}
 
     def __enter__(self) -> DeviceHost:
         self.start()
@@ -192,6 +196,7 @@ class DeviceHost:
                 self.nodes.append(self._make_node(name, dev, sim_node))
             if sim_node is not None:
                 self.nodes.append(sim_node)
+            self._guard_arms()
             for node in self.nodes:
                 self._owner_queryables.append(
                     bus.serve_owner(self.session, self.keys, node.device, self.info)
@@ -201,6 +206,28 @@ class DeviceHost:
         except BaseException:
             self.close()
             raise
+
+    def _guard_arms(self) -> None:
+        """Give every arm node here its host's own safety guard, fed by this host's F/T node in-process
+        (drivers/arm/guard.py). An arm without an F/T node on this host gets a guard that refuses every
+        move, and :attr:`warnings` says why (``rig up`` prints it)."""
+        from drivers.arm.guard import ArmGuard
+        from drivers.arm.node import ArmNode
+        from drivers.ft.node import FTNode
+
+        fts = [n for n in self.nodes if isinstance(n, FTNode)]
+        for arm in (n for n in self.nodes if isinstance(n, ArmNode)):
+            guard = ArmGuard(self.cfg.safety, ft_local=bool(fts))
+            arm.attach_guard(guard)
+            arm.auto_recover = self.cfg.auto_recover
+            for ft in fts:
+                ft.batch_listeners.append(guard.on_wrench_batch)
+            if not fts:
+                self.warnings.append(
+                    f"the arm {arm.device!r} runs on host {self.host!r} but no F/T sensor does: the force "
+                    "limit cannot be enforced where the arm is, so its node refuses every move. Put the ft "
+                    f"device on host {self.host!r} (docs/lab_network.md)."
+                )
 
     def _has_sim(self) -> bool:
         return any(d.backend == "sim" for d in self.devices.values())  # type: ignore[attr-defined]
@@ -288,6 +315,7 @@ def _sim_ft(h: DeviceHost, name: str, dev: Any, sim: SimNode | None) -> DeviceNo
         seed=h.seed,
     )
     h._closers.append(server.close)
+    h.sim_ft_servers[name] = server
     backend = NetFTUdpBackend("127.0.0.1", server.rdt_port, server.http_port)
     return FTNode(h.session, h.keys, name, backend, rate_hz=dev.rate_hz)
 

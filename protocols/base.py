@@ -156,6 +156,8 @@ class Protocol:
         """Move and return the pose reached; raises on a refusal, a device error or a safety stop."""
         ctx.monitor.check()
         reply = ctx.client.move_to(T, speed, angular_speed)
+        if not reply.ok and reply.message.startswith(m.GUARD_PREFIX):
+            raise SafetyError(reply.message)  # the arm's host stopped it (and retracted): a safety abort
         ctx.monitor.check()
         if not reply.ok:
             raise DeviceError(f"arm move refused or failed: {reply.message}")

@@ -120,6 +120,8 @@ def up(
         [*(["--rig", str(rig)] if rig else []), *(["--host", host] if host else []), "--seed", str(seed)]
     )
     with DeviceHost(cfg, host, seed=seed, command=command) as dh:
+        for warning in dh.warnings:
+            typer.echo(f"rig up: WARNING: {warning}", err=True)
         names = ", ".join(n.device for n in dh.nodes)
         endpoints = ", ".join(cfg.hosts[dh.host].listen)
         typer.echo(

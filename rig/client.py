@@ -329,6 +329,8 @@ class SafetyMonitor:
         stop = c.stop(self.violation or "safety")
         if not stop.ok:
             return f"the arm refused to stop: {stop.message}"
+        if stop.message.startswith(m.GUARD_PREFIX) and stop.message.endswith(" m up"):
+            return None  # the arm's host had stopped the motion itself and retracted (drivers/arm/guard.py)
         state = c.arm_state()
         if state.mode == m.ArmState.ERROR:
             if not self.auto_recover:
@@ -343,6 +345,8 @@ class SafetyMonitor:
         T = c.pose()
         T[2, 3] = min(T[2, 3] + self.limits.retract_m, self.limits.workspace.max[2])
         reply = c.move_to(T, speed=self.limits.max_speed_m_s * 0.5)
+        if not reply.ok and reply.message.startswith(m.GUARD_PREFIX) and reply.message.endswith(" m up"):
+            return None  # the arm's host stopped this retract for the same violation and retracted itself
         if not reply.ok:
             return f"the retract of {self.limits.retract_m:g} m was refused or failed: {reply.message}"
         return None

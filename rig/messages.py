@@ -48,6 +48,7 @@ from rig.cdr import boolean, decode, encode, f64, i32, message, schema_of, u8, u
 from rig.errors import MessageError
 
 __all__ = [
+    "GUARD_PREFIX",
     "STEP_FLAG_WRENCH_UNDERFILLED",
     "ArmState",
     "BiasRequest",
@@ -499,6 +500,9 @@ class TriggerRequest:
 
 
 REPLY_CODES = {"OK": 0, "REFUSED": 1, "ERROR": 2, "TIMEOUT": 3}
+#: How the message of a move reply begins when the arm host's own safety guard stopped the motion
+#: (drivers/arm/guard.py; code ERROR): the protocol raises :class:`rig.errors.SafetyError` with it.
+GUARD_PREFIX = "stopped by the arm host's safety guard"
 
 
 @message("rig_msgs/msg/CommandReply", version=1, constants={k: ("uint8", v) for k, v in REPLY_CODES.items()})

@@ -100,6 +100,34 @@ def test_a_clean_retract_is_a_safety_error_for_the_episode() -> None:
     assert client.calls == ["stop", "move"] and client.moved_to[2, 3] == pytest.approx(0.35 + 0.05)
 
 
+def test_when_the_arm_host_already_retracted_the_monitor_does_not_retract_again() -> None:
+    """The arm host's guard saw the violation first (no network in its loop), stopped and retracted: the
+    monitor's stop waits for that and says so, and the monitor does not move the arm a second time."""
+    done = f"{m.GUARD_PREFIX}: force 41.0 N over the limit 30 N (safety.max_force_n); retracted 0.050 m up"
+    client = FakeClient(rig_config(), stop=reply("OK", done))
+    monitor = SafetyMonitor(client)  # type: ignore[arg-type]
+    trip(monitor)
+    with pytest.raises(SafetyError, match=r"force 100\.0 N over the limit") as err:
+        monitor.check()
+    assert not isinstance(err.value, RetractFailedError)
+    assert client.calls == ["stop"]
+    # a guard stop without a retract (its F/T stream went stale): the monitor still makes the arm safe
+    stale = f"{m.GUARD_PREFIX}: the F/T stream on the arm's host is 0.300 s old during the motion"
+    client = FakeClient(rig_config(), stop=reply("OK", stale))
+    monitor = SafetyMonitor(client)  # type: ignore[arg-type]
+    trip(monitor)
+    with pytest.raises(SafetyError):
+        monitor.check()
+    assert client.calls == ["stop", "move"]
+    # the monitor's own retract is stopped by the guard for the same violation, which retracts itself: safe
+    client = FakeClient(rig_config(), move=reply("ERROR", done))
+    monitor = SafetyMonitor(client)  # type: ignore[arg-type]
+    trip(monitor)
+    with pytest.raises(SafetyError) as err:
+        monitor.check()
+    assert not isinstance(err.value, RetractFailedError) and client.calls == ["stop", "move"]
+
+
 @pytest.mark.parametrize(
     "client_kw, cfg_kw, calls, reason",
     [

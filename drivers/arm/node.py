@@ -23,6 +23,7 @@ import numpy as np
 import zenoh
 
 from drivers.arm.base import ArmBackend, ArmReading
+from drivers.arm.guard import GUARD_PREFIX, ArmGuard, GuardTrip
 from drivers.base import DeviceNode
 from rig import bus
 from rig import messages as m
@@ -60,8 +61,12 @@ class ArmNode(DeviceNode):
         backend: ArmBackend,
         safety: SafetyConfig,
         state_rate_hz: float = 1000.0,
+        *,
+        auto_recover: bool = False,
     ) -> None:
         super().__init__(session, keys, device, backend)
+        #: After a guard trip left the arm in error: recover before retracting (the config's auto_recover).
+        self.auto_recover = auto_recover
         self.arm = backend
         self.safety = safety
         self.period = 1.0 / state_rate_hz
@@ -74,6 +79,26 @@ class ArmNode(DeviceNode):
         self._holder: _Claim | None = None
         self._commanders: set[str] = set()
         self._commander_sub: zenoh.Subscriber | None = None
+        #: The limits enforced here, on the arm's host (set by the device host; None: only the refusals
+        #: above, e.g. an arm node used on its own in a test).
+        self.guard: ArmGuard | None = None
+        #: The message of the last move reply the guard's trip made (it may go to a frozen commander).
+        self.last_guard_message = ""
+        self._moving = threading.Event()
+        self._guard_busy = threading.Event()
+
+    def attach_guard(self, guard: ArmGuard) -> None:
+        """Enforce ``guard``'s limits on every motion; a trip aborts the motion from the guard's thread."""
+        guard.stop = self._guard_stop
+        self.guard = guard
+
+    def _guard_stop(self) -> None:
+        self._guard_busy.set()  # from the trip until its retract is done: a stop then waits for it
+        self._abort_motion()
+
+    def _abort_motion(self) -> None:
+        self._abort.set()
+        self.arm.stop()
 
     def _connected(self) -> None:
         self.start_orientation = self.arm.read_state().T_base_wrist[:3, :3].copy()
@@ -98,6 +123,7 @@ class ArmNode(DeviceNode):
 
     def _on_commander_token(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        gone: str | None = None
         with self._claim_lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._commanders.add(key)
@@ -106,7 +132,14 @@ class ArmNode(DeviceNode):
             else:
                 self._commanders.discard(key)
                 if self._holder is not None and self._holder.token == key:
+                    gone = self._holder.holder
                     self._holder = None  # the commander ended (or died): the role is free
+        if gone is not None and self._moving.is_set():
+            # its motion must not go on unwatched: stop it (the guard records why)
+            if self.guard is not None:
+                self.guard.commander_gone(gone)
+            else:
+                self._abort_motion()
 
     def _on_claim(self, req: m.ClaimRequest) -> m.CommandReply:
         """Grant the commanding role unless another live process holds it. The claim lasts as long as the
@@ -193,14 +226,26 @@ class ArmNode(DeviceNode):
                 f"arm is in error ({now.error}); send recover first",
                 pose=m.Pose.from_matrix(now.T_base_wrist),
             )
+        if self.guard is not None and (why := self.guard.why_not_move()) is not None:
+            return bus.reply(req.request_id, "REFUSED", why, pose=m.Pose.from_matrix(now.T_base_wrist))
         if not self._motion_lock.acquire(blocking=False):
             return bus.reply(req.request_id, "REFUSED", "another motion is running; stop it first")
         try:
             self._abort.clear()
-            result = self.arm.move_to(
-                target, req.max_speed, req.max_angular_speed, self._abort, req.timeout_s
-            )
+            if self.guard is not None:
+                self.guard.begin()
+            self._moving.set()
+            try:
+                result = self.arm.move_to(
+                    target, req.max_speed, req.max_angular_speed, self._abort, req.timeout_s
+                )
+            finally:
+                self._moving.clear()
+            trip = self.guard.end() if self.guard is not None else None
+            if trip is not None:
+                return self._after_trip(req, trip)
         finally:
+            self._guard_busy.clear()
             self._motion_lock.release()
         pose = m.Pose.from_matrix(result.reading.T_base_wrist)
         code = {"reached": "OK", "stopped": "ERROR", "timeout": "TIMEOUT"}.get(result.outcome, "ERROR")
@@ -209,7 +254,66 @@ class ArmNode(DeviceNode):
             req.request_id, code, message, pose=pose, stamp=m.Time.from_ns(result.reading.time_ns)
         )
 
+    def _after_trip(self, req: m.MoveRequest, trip: GuardTrip) -> m.CommandReply:
+        """The guard stopped the motion: for a limit violation retract upward by ``safety.retract_m`` here
+        (recovering first where ``auto_recover`` allows), then answer with what happened."""
+        assert self.guard is not None
+        note = ""
+        if trip.retracts:
+            note = "; " + self._retract()
+        reading = self.arm.read_state()
+        self.last_guard_message = f"{GUARD_PREFIX}: {trip.reason}{note}"
+        return bus.reply(
+            req.request_id,
+            "ERROR",
+            self.last_guard_message,
+            pose=m.Pose.from_matrix(reading.T_base_wrist),
+            stamp=m.Time.from_ns(reading.time_ns),
+        )
+
+    def _retract(self) -> str:
+        """Move straight up by ``safety.retract_m`` (kept inside the workspace), slowly; says how it went."""
+        assert self.guard is not None
+        s = self.safety
+        reading = self.arm.read_state()
+        if reading.error:
+            if not self.auto_recover:
+                return (
+                    f"not retracted: the arm is in error ({reading.error}) and safety.auto_recover is off; "
+                    "recover it by hand after checking the rig"
+                )
+            self.arm.recover()
+            reading = self.arm.read_state()
+            if reading.error:
+                return f"not retracted: recovery failed ({reading.error})"
+        target = reading.T_base_wrist.copy()
+        target[2, 3] = min(target[2, 3] + s.retract_m, s.workspace.max[2])
+        rise = float(target[2, 3] - reading.T_base_wrist[2, 3])
+        speed = min(0.05, s.max_speed_m_s)
+        self._abort.clear()
+        self.guard.begin_retract()
+        self._moving.set()
+        try:
+            res = self.arm.move_to(target, speed, s.max_angular_speed_rad_s, self._abort, rise / speed + 10.0)
+        finally:
+            self._moving.clear()
+            again = self.guard.end()
+        if again is not None:
+            return f"the retract was stopped too: {again.reason}"
+        if res.outcome != "reached":
+            return f"the retract did not finish ({res.outcome}: {res.message})"
+        return f"retracted {rise:.3f} m up"
+
     def _on_stop(self, req: m.StopRequest) -> m.CommandReply:
+        if self._guard_busy.is_set():
+            # the guard already stopped this motion and is making the arm safe: let its retract finish (a
+            # stop now would abort it), then say what it did, so the caller does not retract a second time
+            if self._motion_lock.acquire(timeout=60.0):
+                self._motion_lock.release()
+            reading = self.arm.read_state()
+            return bus.reply(
+                req.request_id, "OK", self.last_guard_message, pose=m.Pose.from_matrix(reading.T_base_wrist)
+            )
         self._abort.set()
         self.arm.stop()
         reading = self.arm.read_state()
@@ -232,6 +336,8 @@ class ArmNode(DeviceNode):
         next_t = time.monotonic()
         while not self.stopping.is_set():
             reading = self.arm.read_state()
+            if self.guard is not None:
+                self.guard.on_state(reading.T_base_wrist, reading.time_ns)
             pub.publish(state_message(reading, self.device), reading.time_ns or None)
             next_t += self.period
             delay = next_t - time.monotonic()

@@ -16,8 +16,10 @@ Without ``rate_hz`` (a polled CAN box) the host receive time is used.
 from __future__ import annotations
 
 import itertools
+import logging
 import queue
 from collections import deque
+from collections.abc import Callable
 from typing import ClassVar
 
 import numpy as np
@@ -28,6 +30,8 @@ from drivers.ft.base import FTBackend, WrenchBatch
 from rig import bus
 from rig import messages as m
 from rig.cdr import encode
+
+log = logging.getLogger(__name__)
 
 
 class FTNode(DeviceNode):
@@ -49,6 +53,10 @@ class FTNode(DeviceNode):
         self.frame_id = frame_id
         self._bias_requests: queue.Queue = queue.Queue()
         self.clock = DeviceClock(rate_hz) if rate_hz else None
+        #: Called with ``(stamps_ns, wrenches, received_ns)`` of every batch before it is published, in this
+        #: process and on this node's thread (the arm host's safety guard): keep them short; an exception is
+        #: logged.
+        self.batch_listeners: list[Callable[[np.ndarray, np.ndarray, np.ndarray], None]] = []
 
     def _handlers(self) -> dict:
         return {"bias": self._on_bias}
@@ -82,6 +90,11 @@ class FTNode(DeviceNode):
     def _publish(self, pub: bus.StreamPublisher, sample: m.WrenchSample, batch: WrenchBatch) -> None:
         f, t = sample.wrench.force, sample.wrench.torque
         times = batch.time_ns if self.clock is None else self.clock.stamps(batch.ft_sequence, batch.time_ns)
+        for listener in self.batch_listeners:
+            try:
+                listener(times, batch.wrench, batch.time_ns)
+            except Exception:  # a listener must never stop the stream
+                log.exception("F/T batch listener %r failed", listener)
         for i in range(len(batch)):
             ns = int(times[i])
             sample.header.stamp = m.Time.from_ns(ns)
