@@ -79,7 +79,7 @@ safety:
   retract_m: 0.05
   # During a motion the F/T stream on the arm's host may be this old at most (s), or the motion stops. The
   # sim box shares this machine's CPUs with everything else (a test run, training): 0.05 on a real rig.
-  ft_max_age_s: 0.25
+  ft_max_age_s: 0.5
   on_violation: continue
   # The sim arm recovers from a reflex by itself before the retract (a real arm's default is off).
   auto_recover: true

@@ -119,6 +119,7 @@ def rig(tmp_path: Path) -> Iterator[tuple]:
     raw = yaml.safe_load((repo_configs_dir() / "sim.yaml").read_text())
     raw["hosts"]["local"]["listen"] = [f"tcp/127.0.0.1:{port}"]
     raw["safety"]["max_force_n"] = 20.0
+    raw["safety"]["ft_max_age_s"] = 0.25
     cfg_path = tmp_path / "sim.yaml"
     cfg_path.write_text(yaml.safe_dump(raw))
     with DeviceHost(load_config(cfg_path), seed=0) as host:
@@ -218,7 +219,7 @@ def test_a_commander_killed_mid_move_stops_the_arm(rig) -> None:
 
 
 def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
-    """The F/T box goes silent for 1 s during a move: older than safety.ft_max_age_s, so the arm host
+    """The F/T box goes silent for 1 s during a move: older than safety.ft_max_age_s (0.25 s), so the arm host
     stops the motion (no retract: nothing was violated, the force is just unknown) and says why."""
     from rig.client import RigClient
 

@@ -78,10 +78,16 @@ class SimArmBackend(ArmBackend):
                     f"the motion needs {duration:.2f} s at the given speeds, timeout is {timeout_s:g} s",
                 )
             self._moving = True
-            start = time.monotonic()
+            # motion time advances with the wall clock, but by at most 4 steps per iteration: a thread that a
+            # busy machine stalled resumes where it was instead of jumping ahead (no burst of speed, which
+            # the arm host's guard would rightly stop; a real arm's controller never stalls like that)
+            elapsed, last = 0.0, time.monotonic()
             try:
                 while True:
-                    s = min(1.0, (time.monotonic() - start) / duration)
+                    now = time.monotonic()
+                    elapsed += min(now - last, 4 * self.step_s)
+                    last = now
+                    s = min(1.0, elapsed / duration)
                     try:
                         self._commanded = interpolate(T0, T_target, s)
                         self.world.set_pose(self.settle(self._commanded))

@@ -369,7 +369,7 @@ def test_error_mid_motion_is_reported_refused_and_recovered(kind: ArmKind, arm: 
         reading = arm.read_state()
         assert reading.error and not reading.moving
         # a backend that lost its connection reports its last pose until it has reconnected: wait for that
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 20  # a loaded machine reconnects slowly
         while getattr(arm, "_lost_since", None) is not None and time.monotonic() < deadline:
             arm.read_state()
             threading.Event().wait(0.01)
