@@ -19,9 +19,15 @@ with ``zenoh.access_control`` only the listed hosts may command the arm (see doc
 Every published message has an *envelope*: the Zenoh attachment packs ``(sequence, device_time_ns)`` as two
 little-endian uint64. The payload is the message's CDR bytes, exactly what the recorder writes to MCAP
 (sequence -> MCAP ``sequence``, device time -> ``publish_time``, arrival -> ``log_time``).
-Recorded streams are
-published RELIABLE with congestion control BLOCK: a slow subscriber slows the publisher down instead of
-losing samples.
+Streams are
+published RELIABLE (no loss on the wire) with congestion control DROP: a slow or stuck subscriber, on any
+host, loses samples on its own link only (its sequence numbers count them as gaps) and never delays the
+publisher, the device's own loops or the other subscribers. With BLOCK, one stuck reader on a read-only host
+held the device host's publisher for Zenoh's 5 s ``wait_before_close`` and starved every other host
+(issue 14). Each link's data queue holds :data:`DATA_QUEUE_BATCHES` batches, so a reader that stalls
+briefly loses nothing. Clouds (:data:`BULK_TYPES`) go at a lower priority with BLOCK, in their own queue
+behind the small streams: a stuck reader can delay clouds (for up to Zenoh's 5 s, after which its link is
+closed), never the wrench and arm state. Commands and their replies (queries) keep Zenoh's default, BLOCK.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from rig.messages import (
     REPLY_CODES,
     CommandReply,
     OwnerRequest,
+    PointCloud2,
     ProcessInfo,
     SequencesRequest,
     StreamSequence,
@@ -103,6 +110,15 @@ class Keys:
 
 
 # --- sessions ---------------------------------------------------------------------------------------
+#: Message types too big for DROP (a 38 MB cloud is hundreds of fragments; DROP would lose whole clouds to a
+#: healthy reader): sent at priority DATA_LOW, in their own queue behind the small streams, with BLOCK.
+BULK_TYPES: frozenset[type] = frozenset({PointCloud2})
+
+#: Batches (of up to 64 KiB) each link queues for the DATA priority before DROP drops (Zenoh's default 2):
+#: about 1 MiB, a second of every stream of the sim rig, so a reader that stalls briefly loses nothing.
+DATA_QUEUE_BATCHES = 16
+
+
 def session_config(
     cfg: RigConfig,
     host: str | None = None,
@@ -130,10 +146,11 @@ def session_config(
             "gossip": {"enabled": z.gossip_scouting},
         },
         "transport": {
+            "link": {"tx": {"queue": {"size": {"data": DATA_QUEUE_BATCHES}}}},
             "shared_memory": {
                 "enabled": z.shared_memory,
                 "transport_optimization": {"pool_size": z.shm_pool_mib * 1024 * 1024},
-            }
+            },
         },
     }
     if z.tls is not None:
@@ -292,7 +309,9 @@ def _schema_from_encoding(enc: zenoh.Encoding) -> str:
 class StreamPublisher:
     """Publishes one stream of one message type with a sequence-numbered envelope.
 
-    ``reliable=True`` (the default, for everything recorded) uses RELIABLE + BLOCK; never DROP for data.
+    ``reliable=True`` (the default, for everything recorded) uses RELIABLE + DROP (see the module
+    docstring: a stuck reader loses samples on its own link, nobody else waits for it); ``reliable=False``
+    leaves the reliability to Zenoh's default.
     """
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type, *, reliable: bool = True) -> None:
@@ -304,6 +323,8 @@ class StreamPublisher:
         kwargs: dict[str, Any] = {"encoding": _encoding_for(msg_type)}
         if reliable:
             kwargs["reliability"] = zenoh.Reliability.RELIABLE
+        if msg_type in BULK_TYPES:
+            kwargs["priority"] = zenoh.Priority.DATA_LOW
             kwargs["congestion_control"] = zenoh.CongestionControl.BLOCK
         else:
             kwargs["congestion_control"] = zenoh.CongestionControl.DROP

@@ -74,8 +74,11 @@ class CollectResult:
 
 # --- devices ---------------------------------------------------------------------------------------
 @contextlib.contextmanager
-def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus.AliveWatcher]:
-    """Wait for every configured device's liveliness token; on the sim rig start ``rig up`` if needed.
+def reach_devices(
+    cfg: RigConfig, session, seed: int, say=print, host: str | None = None
+) -> Iterator[bus.AliveWatcher]:
+    """Wait for every configured device's liveliness token; on the sim rig start ``rig up`` if needed
+    (only where this process runs on the sim world's host: ``host`` None, or the config's ``sim_host``).
 
     Devices that are already running are used, and collect says whose they are (which process, started by
     whom). A ``rig up`` child it starts watches a pipe from this process (``--stop-with-stdin``) and runs in
@@ -93,8 +96,17 @@ def reach_devices(cfg: RigConfig, session, seed: int, say=print) -> Iterator[bus
             watcher.wait_for(wanted, 1.0)
             say(f"collect: {_whose(session, keys, cfg)}")
         except BusTimeoutError:
-            if not cfg.is_simulated:
-                watcher.wait_for(wanted, 10.0)  # raises with the missing devices named
+            elsewhere = host is not None and cfg.sim_host is not None and host != cfg.sim_host
+            if not cfg.is_simulated or elsewhere:
+                try:
+                    watcher.wait_for(wanted, 10.0)  # raises with the missing devices named
+                except BusTimeoutError as err:
+                    if not elsewhere:
+                        raise
+                    raise BusTimeoutError(
+                        f"{err}; the simulated devices run on host {cfg.sim_host!r}: start them there "
+                        f"(`rig up --host {cfg.sim_host}`)"
+                    ) from err
                 say(f"collect: {_whose(session, keys, cfg)}")
             else:
                 devices = ", ".join(sorted(cfg.devices))
@@ -331,7 +343,7 @@ def collect(
         )
     try:
         with (
-            reach_devices(cfg, session, seed, say) as watcher,
+            reach_devices(cfg, session, seed, say, bus.tool_host(cfg, host)) as watcher,
             command_rig(cfg, session, _description(protocol_name, object_id)),
         ):
             client = RigClient(session, cfg)
