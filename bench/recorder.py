@@ -3,8 +3,8 @@
 A *publisher* process (``multiprocessing`` "spawn") opens a device-host session with ``rig.bus`` (peer mode,
 scouting off, TCP on 127.0.0.1 with a free port, the rig config's defaults otherwise, so the implicit
 shared-memory pool is Zenoh's 16 MiB default and a 38 MB cloud goes over TCP) and publishes with
-``StreamPublisher`` (RELIABLE; DROP, clouds BLOCK at low priority; the rig envelope), each stream from its own thread on a
-``t0 + i/rate`` schedule (a late wake-up publishes every message that is due):
+``StreamPublisher`` (RELIABLE; DROP, clouds BLOCK at low priority; the rig envelope), each stream from its
+own thread on a ``t0 + i/rate`` schedule (a late wake-up publishes every message that is due):
 
 * ``rig/bench/ft/wrench``: ``WrenchSample`` at 7000 Hz, each built and encoded as a driver does;
 * ``rig/bench/arm/state``: ``ArmState`` at 1000 Hz, built and encoded each time;

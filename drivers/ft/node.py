@@ -125,9 +125,12 @@ class DeviceClock:
     Each sample's offset is ramped linearly over the batch, so stamps stay monotonic and no step between two
     consecutive samples differs from a period by more than those fractions. Two cases step instead, counted
     in ``resyncs``: a new stream (the sequence jumps backwards or by more than 10 s), and the window's least
-    offset lying more than ``resync_s`` above the estimate (the host clock was stepped forward, e.g. by NTP;
-    slewing 0.5 s at 1000 ppm would take more than 8 minutes). ``offset_error_ns`` is the last batch's
-    window minimum minus the estimate (how far the estimate trails the least delayed arrivals).
+    offset lying more than ``resync_s`` above the estimate for ``resync_hold_s`` on end (the host clock was
+    stepped forward, e.g. by NTP; slewing 0.5 s at 1000 ppm would take more than 8 minutes). A reader that
+    stalls for seconds (a busy host: every arrival late, then a burst) does not last that long, and is
+    ridden out: stepping to its late arrivals would put the stamps that much after the true instants.
+    ``offset_error_ns`` is the last batch's window minimum minus the estimate (how far the estimate trails
+    the least delayed arrivals).
     """
 
     def __init__(
@@ -138,6 +141,7 @@ class DeviceClock:
         max_drift_ppm: float = 1000.0,
         catch_up: float = 0.25,
         resync_s: float = 0.5,
+        resync_hold_s: float = 10.0,
     ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
@@ -150,6 +154,8 @@ class DeviceClock:
         self.max_drift = max_drift_ppm * 1e-6
         self.catch_up = catch_up
         self.resync_ns = resync_s * 1e9
+        self.resync_hold_ns = int(resync_hold_s * 1e9)
+        self._far_since: int | None = None  # host time since which the estimate trails by > resync_s
         self._minima: deque[tuple[int, float]] = deque()  # (host time of the batch, batch least offset)
         self._unwrapped: int | None = None
         self._last_raw: int | None = None
@@ -205,6 +211,7 @@ class DeviceClock:
         self._minima.clear()
         self._base = None
         self._offset = None
+        self._far_since = None
 
     def _segment(self, seq: np.ndarray, host: np.ndarray) -> np.ndarray:
         if self._base is None:
@@ -223,8 +230,14 @@ class DeviceClock:
         else:
             previous = self._offset
             elapsed = float(seq[-1] - self._last_seq) * self.period_ns
-            if target - previous > self.resync_ns:
+            far = target - previous > self.resync_ns
+            if not far:
+                self._far_since = None
+            elif self._far_since is None:
+                self._far_since = now
+            if far and now - self._far_since >= self.resync_hold_ns:  # type: ignore[operator]
                 self.resyncs += 1
+                self._far_since = None
                 new = target
             else:
                 lo, hi = previous - self.catch_up * elapsed, previous + self.max_drift * elapsed

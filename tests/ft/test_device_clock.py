@@ -96,7 +96,9 @@ def test_a_new_stream_and_a_stepped_host_clock_resync_and_are_counted() -> None:
     stamps = np.concatenate([first, later])
     assert np.diff(stamps).min() > 0
     assert np.abs(later[200:] - true[3200:]).max() < 1.5e6
-    # the host clock stepped 2 s forward (NTP): slewing that would take half an hour, so it steps, counted
+    # the host clock stepped 2 s forward (NTP): slewing that would take half an hour, so once it has held
+    # for resync_hold_s (10 s) it steps, counted
+    seq, true, arrive = arrivals(20.0)
     clock2 = DeviceClock(RATE)
     stepped = arrive.copy()
     stepped[3000:] += 2_000_000_000
@@ -104,6 +106,23 @@ def test_a_new_stream_and_a_stepped_host_clock_resync_and_are_counted() -> None:
     assert clock2.resyncs == 1
     assert np.diff(stamps2).min() > 0
     assert np.abs(stamps2[-500:] - (true[-500:] + 2_000_000_000)).max() < 1.5e6
+
+
+def test_a_reader_stalled_for_seconds_is_ridden_out_not_resynced() -> None:
+    """The F/T node's thread stalls 3 s (a busy device host), then reads everything in a burst: every
+    arrival in the 2 s window is late by up to 3 s, but that does not last 10 s, so the stamps keep the
+    true instants (a resync would have put them up to 3 s late, and stepped)."""
+    seq, true, arrive = arrivals(20.0, seed=4)
+    t = (true - true[0]) / 1e9
+    stalled = (t >= 8.0) & (t < 11.0)
+    arrive = arrive.copy()
+    arrive[stalled] = np.maximum(arrive[stalled], true[np.flatnonzero(stalled)[-1]] + 1_000_000)
+    arrive = np.maximum.accumulate(arrive)
+    clock = DeviceClock(RATE)
+    stamps = run_clock(clock, seq, arrive)
+    assert clock.resyncs == 0
+    check_steps(stamps)
+    assert np.abs(stamps - true)[1000:].max() < 5e6
 
 
 def test_reordered_and_repeated_counters_keep_time_monotonic() -> None:
