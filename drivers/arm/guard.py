@@ -161,6 +161,7 @@ class ArmGuard:
                 "force",
                 f"force {f[i]:.1f} N over the limit {s.max_force_n:g} N (safety.max_force_n)",
                 int(stamps_ns[i]),
+                None if received_ns is None else int(received_ns[i]),
             )
         elif over_t.size:
             i = int(over_t[0])

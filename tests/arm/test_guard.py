@@ -51,6 +51,7 @@ def test_a_force_over_the_limit_during_a_motion_stops_it_once() -> None:
     assert trip is not None and trip.kind == "force" and trip.retracts
     assert "force 31.5 N over the limit 30 N (safety.max_force_n)" in trip.reason
     assert 0 <= trip.latency_s < 1.0 and trip.since_sample_s >= trip.latency_s
+    assert trip.received_ns - trip.sample_ns == 200_000, "reached the host 0.2 ms after it was taken"
     assert g.end() is None, "a trip is handed over once"
 
 
