@@ -5,9 +5,9 @@ multicast and gossip scouting off, TCP on 127.0.0.1 with a free port): a *sink* 
 ``multiprocessing``'s "spawn" start method) listens on the rig host's endpoint and runs the subscribers and
 queryables; this process opens a tool session that connects to it and publishes. The sink declares a
 liveliness token after all its subscribers and queryables; publishing starts only once this process sees
-that token. Data messages go through ``StreamPublisher`` (RELIABLE + BLOCK, the rig envelope with a
+that token. Data messages go through ``StreamPublisher`` (RELIABLE + DROP, the rig envelope with a
 per-stream sequence number) and arrive through ``subscribe`` as ``RawMessage``s, exactly as a driver and the
-recorder use the bus.
+recorder use the bus. ``--netns`` (root) runs the sink in another network namespace, over a veth link.
 
 Every data phase ends with a **drain handshake**: the publisher sends the last sequence number it published
 in a query to the sink, whose handler replies only once its subscriber has seen that sequence (or after a
@@ -49,6 +49,7 @@ did not start, a handshake timed out).
     python bench/bus.py             # the full run, about 35 s
     python bench/bus.py --quick     # a smoke check, about 10 s: 1 s of wrench, short runs, 200 round trips
     python bench/bus.py --seconds 30
+    python bench/bus.py --netns     # the same phases between two network namespaces (root), shm off
 """
 
 from __future__ import annotations
@@ -133,12 +134,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def raw_config(port: int, shared_memory: bool) -> dict[str, Any]:
-    """A minimal valid rig config: one host listening on ``127.0.0.1:port``."""
+def raw_config(port: int, shared_memory: bool, address: str = "127.0.0.1") -> dict[str, Any]:
+    """A minimal valid rig config: one host listening on ``address:port`` (not loopback: plain TCP on a
+    network the benchmark made, ``zenoh.insecure``)."""
     return {
         "rig": {"name": RIG},
-        "hosts": {"local": {"listen": [f"tcp/127.0.0.1:{port}"]}},
-        "zenoh": {"shared_memory": shared_memory},
+        "hosts": {"local": {"listen": [f"tcp/{address}:{port}"]}},
+        "zenoh": {"shared_memory": shared_memory, **({"insecure": True} if address != "127.0.0.1" else {})},
         "safety": {
             "workspace": {"min": [0.2, -0.4, 0.0], "max": [0.8, 0.4, 0.6]},
             "max_force_n": 30,
@@ -267,8 +269,13 @@ def check_content(
     return "; ".join(problems) or "ok"
 
 
-def sink_main(raw: dict[str, Any], pool_bytes: int | None, ready: Any) -> None:
-    """The other process: counting subscribers, the bias command, the ping echo, the control queryable."""
+def sink_main(raw: dict[str, Any], pool_bytes: int | None, ready: Any, netns: str | None = None) -> None:
+    """The other process: counting subscribers, the bias command, the ping echo, the control queryable
+    (``netns``: in that network namespace, the other end of the veth link)."""
+    if netns is not None:
+        from bench.netns import enter
+
+        enter(netns)
     keys = bus.Keys(RIG)
     session = open_bench_session(raw, "local", pool_bytes)
     quit_event = threading.Event()
@@ -332,12 +339,16 @@ class Sink:
     shared_memory: bool
     pool_bytes: int | None = None
     keys: bus.Keys = field(default_factory=lambda: bus.Keys(RIG))
+    #: (namespace, address) of the sink's end of a veth link (``--netns``), or None: loopback.
+    netns: tuple[str, str] | None = None
 
     def __enter__(self) -> Sink:
-        raw = raw_config(free_port(), self.shared_memory)
+        address = self.netns[1] if self.netns else "127.0.0.1"
+        raw = raw_config(free_port(), self.shared_memory, address)
         ctx = mp.get_context("spawn")
         ready = ctx.Event()
-        self.proc = ctx.Process(target=sink_main, args=(raw, self.pool_bytes, ready), daemon=True)
+        ns = self.netns[0] if self.netns else None
+        self.proc = ctx.Process(target=sink_main, args=(raw, self.pool_bytes, ready, ns), daemon=True)
         self.proc.start()
         if not ready.wait(60):
             self.proc.kill()
@@ -635,7 +646,14 @@ def main() -> int:
         "--seconds", type=float, default=None, help="paced wrench duration (default 10, quick 1)"
     )
     parser.add_argument("--quick", action="store_true", help="a short smoke run (about 10 s)")
+    parser.add_argument(
+        "--netns",
+        action="store_true",
+        help="run the sink in another network namespace, over a veth link (root; shared memory off)",
+    )
     args = parser.parse_args()
+    if args.netns:
+        return main_netns(args)
     seconds = args.seconds if args.seconds is not None else (1.0 if args.quick else 10.0)
     if seconds <= 0:
         parser.error("--seconds must be > 0")
@@ -681,6 +699,45 @@ def main() -> int:
     except (BenchError, RigError) as err:
         print(f"bench/bus.py: {err}", file=sys.stderr)
         return 2
+    if out.lost:
+        print(f"FAIL: {out.lost} message(s) lost", file=sys.stderr)
+        return 1
+    print("0 messages lost")
+    return 0
+
+
+def main_netns(args: argparse.Namespace) -> int:
+    """The two-namespace variant: the sink on one end of a veth pair, this process on the other; shared
+    memory off (both namespaces see the same /dev/shm, so it would bypass the link). Wrench paced, the
+    round trips and the 1.2 MB cloud."""
+    from bench.netns import TwoHosts, enter, why_not
+
+    why = why_not()
+    if why is not None:
+        print(f"bench/bus.py --netns: {why}", file=sys.stderr)
+        return 2
+    seconds = args.seconds if args.seconds is not None else (1.0 if args.quick else 10.0)
+    round_trips = 200 if args.quick else 2000
+    hosts = TwoHosts()
+    try:
+        enter(hosts.b)  # this process (its Zenoh threads are made later, in here) on the other end
+        print(
+            f"bench/bus.py --netns: eclipse-zenoh {importlib.metadata.version('eclipse-zenoh')}, "
+            f"Python {platform.python_version()}, {os.cpu_count()} CPUs; two network namespaces over a veth "
+            f"pair ({hosts.addr_a} <-> {hosts.addr_b}), TCP, peer mode, scouting off, shared memory off",
+            flush=True,
+        )
+        out = Outcome()
+        with Sink(shared_memory=False, netns=(hosts.a, hosts.addr_a)) as sink:
+            bench_wrench_paced(sink, out, seconds, WRENCH_RATE_HZ)
+            bench_call(sink, out, round_trips)
+            bench_ping(sink, out, round_trips)
+            bench_cloud(sink, out, "veth", "cloud_1m", encoded_cloud(100_000), 0.3 if args.quick else 2.0)
+    except (BenchError, RigError, OSError) as err:
+        print(f"bench/bus.py --netns: {err}", file=sys.stderr)
+        return 2
+    finally:
+        hosts.close()
     if out.lost:
         print(f"FAIL: {out.lost} message(s) lost", file=sys.stderr)
         return 1

@@ -77,9 +77,10 @@ safety:
   # down); the nominal scan's steepest views tilt 1.2 rad.
   max_tilt_rad: 1.4
   retract_m: 0.05
-  # During a motion the F/T stream on the arm's host may be this old at most (s), or the motion stops. The
-  # sim box shares this machine's CPUs with everything else (a test run, training): 0.05 on a real rig.
-  ft_max_age_s: 0.5
+  # During a motion the F/T stream on the arm's host may be this old at most (s), or the motion stops: 0.05
+  # on a real rig. The sim box, its reader and the physics are Python threads sharing this machine's CPUs
+  # with everything else (a test run stalled them 0.6 s on 2 cores), so the sim rig allows 2 s.
+  ft_max_age_s: 2.0
   on_violation: continue
   # The sim arm recovers from a reflex by itself before the retract (a real arm's default is off).
   auto_recover: true

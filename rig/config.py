@@ -346,7 +346,7 @@ class SafetyConfig(_Model):
     retract_m: float = Field(0.05, gt=0, le=0.3)
     #: During a motion, the arm host's own F/T stream may be at most this old (s); older stops the motion
     #: (drivers/arm/guard.py): without fresh samples the force limit is not enforced.
-    ft_max_age_s: float = Field(0.05, gt=0, le=1.0)
+    ft_max_age_s: float = Field(0.05, gt=0, le=10.0)
     on_violation: Literal["continue", "exit"] = "continue"
     auto_recover: bool | None = None
 

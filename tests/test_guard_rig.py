@@ -119,7 +119,7 @@ def rig(tmp_path: Path) -> Iterator[tuple]:
     raw = yaml.safe_load((repo_configs_dir() / "sim.yaml").read_text())
     raw["hosts"]["local"]["listen"] = [f"tcp/127.0.0.1:{port}"]
     raw["safety"]["max_force_n"] = 20.0
-    raw["safety"]["ft_max_age_s"] = 0.25
+    raw["safety"]["ft_max_age_s"] = 1.0  # a test run's load stalls the in-process F/T reads for ~0.6 s
     cfg_path = tmp_path / "sim.yaml"
     cfg_path.write_text(yaml.safe_dump(raw))
     with DeviceHost(load_config(cfg_path), seed=0) as host:
@@ -219,7 +219,7 @@ def test_a_commander_killed_mid_move_stops_the_arm(rig) -> None:
 
 
 def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
-    """The F/T box goes silent for 1 s during a move: older than safety.ft_max_age_s (0.25 s), so the arm host
+    """The F/T box goes silent for 3 s during a move: older than safety.ft_max_age_s (1 s), so the arm host
     stops the motion (no retract: nothing was violated, the force is just unknown) and says why."""
     from rig.client import RigClient
 
@@ -233,8 +233,8 @@ def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
         watcher.close()
         (server,) = host.sim_ft_servers.values()
         T = client.pose()
-        T[2, 3] -= 0.04
-        threading.Timer(0.5, server.go_silent, args=(1.0,)).start()
+        T[2, 3] -= 0.06  # 3 s at 2 cm/s
+        threading.Timer(0.5, server.go_silent, args=(3.0,)).start()
         reply = client.move_to(T, 0.02, 0.5, timeout_s=30.0)
         assert not reply.ok and reply.message.startswith(GUARD_PREFIX), reply.message
         assert "the F/T stream on the arm's host is" in reply.message and "retract" not in reply.message

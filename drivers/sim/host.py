@@ -147,6 +147,14 @@ class SimWorldHost:
         self._lock = threading.RLock()
         self._pose = np.asarray(home if home is not None else DEFAULT_HOME, dtype=float).copy()
         self._world: SpatulaWorld | None = None
+        #: (pose, wrench at the sensor, external wrench in base) of the last committed state, swapped as one
+        #: reference: the F/T box (1 kHz) and the arm's state loop read it without the lock, so the arm's
+        #: physics (many trial solves under the lock while it presses) never starves them.
+        self._committed: tuple[np.ndarray, np.ndarray, np.ndarray] = (
+            self._pose.copy(),
+            np.zeros(6),
+            np.zeros(6),
+        )
         self.mount(object_id)
 
     # --- tool --------------------------------------------------------------------------------------
@@ -167,6 +175,7 @@ class SimWorldHost:
                 world = SpatulaWorld(object_id, surface=env, frames=self.frames, seed=self.seed)
             world.solve(self._pose)
             self._world, self.surface = world, env
+            self._commit()
 
     @property
     def object_id(self) -> str:
@@ -181,8 +190,7 @@ class SimWorldHost:
     # --- pose and physics ------------------------------------------------------------------------------
     @property
     def pose(self) -> np.ndarray:
-        with self._lock:
-            return self._pose.copy()
+        return self._committed[0].copy()
 
     def set_pose(self, T_base_wrist: np.ndarray) -> None:
         """Move the wrist (one world step). Raises :class:`SimContactError` for an impossible pose; the
@@ -190,6 +198,19 @@ class SimWorldHost:
         with self._lock:
             self.world.solve(T_base_wrist)
             self._pose = np.asarray(T_base_wrist, dtype=float).copy()
+            self._commit()
+
+    def _commit(self) -> None:
+        """Publish the current state to the lock-free readers (called with the lock held)."""
+        state = self.world.state
+        wrench = np.zeros(6) if state is None else state.wrench.copy()
+        if state is None or not state.in_contact:
+            ext = np.zeros(6)
+        else:
+            f = state.contact_forces_base
+            p = state.contact_points_base - state.T_base_wrist[:3, 3]
+            ext = np.concatenate([f.sum(axis=0), np.cross(p, f).sum(axis=0)])
+        self._committed = (self._pose.copy(), wrench, ext)
 
     def would_collide(self, T_base_wrist: np.ndarray) -> str | None:
         """Why the tool cannot take this pose, or None (the world is left unchanged)."""
@@ -221,9 +242,7 @@ class SimWorldHost:
 
     def wrench(self) -> np.ndarray:
         """The true reaction wrench at the sensor now (sensor frame)."""
-        with self._lock:
-            state = self.world.state
-            return np.zeros(6) if state is None else state.wrench.copy()
+        return self._committed[1].copy()
 
     def wrench_at(self, _time_ns: int) -> np.ndarray:
         """``wrench_source`` for the sim Net F/T box (quasi-static: the wrench of the current pose)."""
@@ -232,13 +251,7 @@ class SimWorldHost:
     def external_wrench_base(self) -> np.ndarray:
         """What a Franka would estimate (``O_F_ext_hat_K``): contact force/torque on the tool, base frame,
         about the wrist origin."""
-        with self._lock:
-            state = self.world.state
-            if state is None or not state.in_contact:
-                return np.zeros(6)
-            f = state.contact_forces_base
-            p = state.contact_points_base - state.T_base_wrist[:3, 3]
-            return np.concatenate([f.sum(axis=0), np.cross(p, f).sum(axis=0)])
+        return self._committed[2].copy()
 
     def scene(self) -> tuple[list, GroundTruth]:
         """Meshes to ray-cast (tool first) and the ground truth, from one consistent state."""
