@@ -114,7 +114,8 @@ class Keys:
 #: healthy reader): sent at priority DATA_LOW, in their own queue behind the small streams, with BLOCK.
 BULK_TYPES: frozenset[type] = frozenset({PointCloud2})
 
-#: Batches (of up to 64 KiB) each link queues for the DATA priority before DROP drops (Zenoh's default 2):
+#: Batches (of up to 64 KiB) each link queues for the DATA priority before DROP drops (Zenoh's default 2; 16
+#: is the most Zenoh 1.10 accepts):
 #: about 1 MiB, a second of every stream of the sim rig, so a reader that stalls briefly loses nothing.
 DATA_QUEUE_BATCHES = 16
 

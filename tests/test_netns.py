@@ -103,11 +103,13 @@ def test_a_link_cut_mid_episode_is_recorded_and_reported(two_hosts: dict, tmp_pa
     )
     try:
         assert up.stdout is not None
+        said = []
         for line in up.stdout:
+            said.append(line)
             if "serving" in line:
                 break
         else:
-            pytest.fail("rig up in the device host's namespace did not come up")
+            pytest.fail("rig up in the device host's namespace did not come up:\n" + "".join(said)[-3000:])
         threading.Thread(target=lambda: [None for _ in up.stdout], daemon=True).start()  # type: ignore[union-attr]
         nominal = subprocess.run(
             [
