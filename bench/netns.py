@@ -38,6 +38,8 @@ class TwoHosts:
         net = 10 + os.getpid() % 200
         self.addr_a, self.addr_b = f"10.77.{net}.1", f"10.77.{net}.2"
         va, vb = f"rb{tag}a", f"rb{tag}b"
+        #: The veth ends (``if_a`` in namespace ``a``): ``ip -n <a> link set <if_a> down`` cuts the link.
+        self.if_a, self.if_b = va, vb
         try:
             for ns in (self.a, self.b):
                 _ip("netns", "add", ns)

@@ -217,7 +217,9 @@ class DeviceHost:
 
         fts = [n for n in self.nodes if isinstance(n, FTNode)]
         for arm in (n for n in self.nodes if isinstance(n, ArmNode)):
-            guard = ArmGuard(self.cfg.safety, ft_local=bool(fts))
+            guard = ArmGuard(
+                self.cfg.safety, ft_local=bool(fts), check_speed=arm.arm.measured_speed_is_physical
+            )
             arm.attach_guard(guard)
             arm.auto_recover = self.cfg.auto_recover
             for ft in fts:

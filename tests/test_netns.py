@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import subprocess
 import sys
 import threading
@@ -29,48 +28,31 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
-def _can_make_namespaces() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root to create network namespaces (CI runs as root)"
-    if shutil.which("ip") is None:
-        return "needs the `ip` command (iproute2)"
-    probe = f"rig-probe-{os.getpid()}"
-    made = _ip("netns", "add", probe, check=False)
-    if made.returncode != 0:
-        return f"`ip netns add` failed here: {made.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
-
-
 @pytest.fixture
 def two_hosts() -> Iterator[dict]:
-    why = _can_make_namespaces()
+    from bench.netns import TwoHosts, why_not
+
+    why = why_not()
+    if why is None:
+        try:
+            hosts = TwoHosts()
+        except OSError as err:
+            why = f"network namespaces cannot be made here: {err}"
     if why is not None:
         pytest.skip(why)
-    tag = f"{os.getpid() % 100000}"
-    a, b = f"rig-rt-{tag}", f"rig-ws-{tag}"
-    va, vb = f"rv{tag}a", f"rv{tag}b"
-    net = 10 + os.getpid() % 200
-    addr = {a: f"10.77.{net}.1", b: f"10.77.{net}.2"}
     try:
-        for ns in (a, b):
-            _ip("netns", "add", ns)
-            _ip("-n", ns, "link", "set", "lo", "up")
-        _ip("link", "add", va, "type", "veth", "peer", "name", vb)
-        _ip("link", "set", va, "netns", a)
-        _ip("link", "set", vb, "netns", b)
-        _ip("-n", a, "addr", "add", f"{addr[a]}/24", "dev", va)
-        _ip("-n", b, "addr", "add", f"{addr[b]}/24", "dev", vb)
-        _ip("-n", a, "link", "set", va, "up")
-        _ip("-n", b, "link", "set", vb, "up")
-        yield {"rt": a, "ws": b, "rt_if": va, "addr": addr}
+        yield {
+            "rt": hosts.a,
+            "ws": hosts.b,
+            "rt_if": hosts.if_a,
+            "addr": {hosts.a: hosts.addr_a, hosts.b: hosts.addr_b},
+        }
     finally:
-        for ns in (a, b):
-            _ip("netns", "del", ns, check=False)
+        hosts.close()
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", *args], capture_output=True, text=True, check=True)
 
 
 def _in(ns: str, *cmd: str) -> list[str]:

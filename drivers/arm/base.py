@@ -40,6 +40,10 @@ class ArmBackend(Backend):
     ``abort`` is set. Speeds given are already checked against the rig's limits by the node.
     """
 
+    #: Whether the wrist speed measured from successive states is the arm's real speed (a real-time
+    #: controller), so that the arm host's guard may stop a motion that is too fast (drivers/arm/guard.py).
+    measured_speed_is_physical: bool = True
+
     @abstractmethod
     def read_state(self) -> ArmReading: ...
 

@@ -8,8 +8,9 @@ before publishing them (:meth:`ArmGuard.on_wrench_batch`), and the arm node hand
 
 * a force or torque norm over ``safety.max_force_n`` / ``safety.max_torque_nm``,
 * the wrist leaving the workspace box (5 mm margin, as the monitor),
-* the wrist moving faster than 1.5 x ``safety.max_speed_m_s`` + 2 cm/s over 50 ms (a backend that does
-  not honour the speed it was given),
+* the wrist moving faster than 1.5 x ``safety.max_speed_m_s`` + 2 cm/s over 50 ms (a backstop against a
+  backend that does not honour the speed it was given: the node already refuses commands over the limit;
+  not for the sim arm, whose solver steps the wrist in jumps: ``ArmBackend.measured_speed_is_physical``),
 * the host's own F/T stream being older than ``safety.ft_max_age_s`` (the sensor or its node stalled:
   the force limit cannot be enforced),
 * the commanding process's liveliness token disappearing (it died, or its link is gone).
@@ -80,10 +81,18 @@ class ArmGuard:
     sets it to abort its motion); ``ft_local``: whether this host's F/T node feeds the guard."""
 
     def __init__(
-        self, safety: SafetyConfig, *, ft_local: bool, stop: Callable[[], None] | None = None
+        self,
+        safety: SafetyConfig,
+        *,
+        ft_local: bool,
+        stop: Callable[[], None] | None = None,
+        check_speed: bool = True,
     ) -> None:
         self.safety = safety
         self.ft_local = ft_local
+        #: Whether the measured wrist speed is checked (off for an arm whose measured speed is not physical,
+        #: the sim arm: ``ArmBackend.measured_speed_is_physical``).
+        self.check_speed = check_speed
         self.stop = stop
         self.max_age_ns = int(safety.ft_max_age_s * 1e9)
         self._lock = threading.Lock()
@@ -182,28 +191,38 @@ class ArmGuard:
         if not s.workspace.contains(p, margin=0.005):
             self._fire("workspace", f"wrist at {np.round(p, 3).tolist()} left the workspace box", now)
             return
+        if self.check_speed and self._too_fast(p, now):
+            return
+        self._stale_check(now)
+
+    def _too_fast(self, p: np.ndarray, now: int) -> bool:
+        """Trip (and say True) if the wrist moved faster than the limit over the last 50 ms."""
         self._poses.append((now, p.copy()))
         while len(self._poses) > 2 and now - self._poses[1][0] >= SPEED_WINDOW_S * 1e9:
             self._poses.popleft()
         t0, p0 = self._poses[0]
-        if now - t0 >= SPEED_WINDOW_S * 1e9:
-            v = float(np.linalg.norm(p - p0)) / ((now - t0) / 1e9)
-            limit = SPEED_FACTOR * s.max_speed_m_s + SPEED_ALLOWANCE_M_S
-            if v > limit:
-                self._fire(
-                    "speed",
-                    f"the wrist moved at {v:.3f} m/s, more than {limit:.3f} m/s "
-                    f"({SPEED_FACTOR:g} x safety.max_speed_m_s + {SPEED_ALLOWANCE_M_S:g})",
-                    now,
-                )
-                return
+        if now - t0 < SPEED_WINDOW_S * 1e9:
+            return False
+        v = float(np.linalg.norm(p - p0)) / ((now - t0) / 1e9)
+        limit = SPEED_FACTOR * self.safety.max_speed_m_s + SPEED_ALLOWANCE_M_S
+        if v <= limit:
+            return False
+        self._fire(
+            "speed",
+            f"the wrist moved at {v:.3f} m/s, more than {limit:.3f} m/s "
+            f"({SPEED_FACTOR:g} x safety.max_speed_m_s + {SPEED_ALLOWANCE_M_S:g})",
+            now,
+        )
+        return True
+
+    def _stale_check(self, now: int) -> None:
         if self.ft_local and not self._retracting:
             age = self.ft_age_s()
             if age is not None and age * 1e9 > self.max_age_ns:
                 self._fire(
                     "ft_stale",
                     f"the F/T stream on the arm's host is {age:.3f} s old during the motion "
-                    f"(safety.ft_max_age_s {s.ft_max_age_s:g} s)",
+                    f"(safety.ft_max_age_s {self.safety.ft_max_age_s:g} s)",
                     now,
                 )
 

@@ -84,6 +84,13 @@ def test_torque_workspace_and_speed_trip_and_say_which() -> None:
         g.on_state(pose(z=0.3 - 0.3 * i * 0.01), t0 + i * 10_000_000)
     trip = g.end()
     assert trip is not None and trip.kind == "speed" and "0.300 m/s" in trip.reason
+    # an arm whose measured speed is not physical (the sim arm's solver steps): no speed check
+    g = ArmGuard(safety(max_speed_m_s=0.1), ft_local=True, check_speed=False)
+    g.begin()
+    for i in range(11):
+        g.on_wrench_batch(*wrenches(1.0))
+        g.on_state(pose(z=0.3 - 0.3 * i * 0.01), t0 + i * 10_000_000)
+    assert g.end() is None
 
 
 def test_a_stale_ft_stream_stops_the_motion_and_refuses_the_next() -> None:
