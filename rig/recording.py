@@ -699,6 +699,7 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 ChannelSummary(topic, ch.schema_label, 0, math.nan, missing=0 if is_bus else None)
             )
             continue
+        lag, drift = _clock(st, ch)
         info.channels.append(
             ChannelSummary(
                 topic,
@@ -711,8 +712,8 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 st.bytes,
                 st.lost_before_samples if _is_wrench(ch) else None,
                 time_steps_ns=_time_steps(st, ch),
-                stamp_lag_ns=_clock(st, ch)[0],
-                clock_drift_ppm=_clock(st, ch)[1],
+                stamp_lag_ns=lag,
+                clock_drift_ppm=drift,
             )
         )
         if is_bus and _is_wrench(ch) and st.missing:

@@ -261,11 +261,7 @@ def test_a_command_answered_too_late_is_a_timeout(peers) -> None:
         return bus.reply(req.request_id)
 
     q = bus.serve_command(device, keys.command("arm", "stop"), m.StopRequest, slow)
-    querier = tool.declare_querier(keys.command("arm", "stop"))
-    deadline = time.monotonic() + 10
-    while not querier.matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.01)  # until the tool knows the queryable (no event to await in zenoh-python)
-    querier.undeclare()
+    wait_queryable(tool, keys.command("arm", "stop"))
     try:
         with pytest.raises(bus.BusTimeoutError, match=r"did not answer within 0\.3 s"):
             bus.call(tool, keys.command("arm", "stop"), m.StopRequest(), 0.3)
@@ -314,11 +310,7 @@ def test_a_lost_link_ends_a_waiting_command_at_once(peers) -> None:
         return bus.reply(req.request_id)
 
     q = bus.serve_command(device, keys.command("arm", "stop"), m.StopRequest, stuck)
-    querier = tool.declare_querier(keys.command("arm", "stop"))
-    deadline = time.monotonic() + 10
-    while not querier.matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.01)  # until the tool knows the queryable (no event to await in zenoh-python)
-    querier.undeclare()
+    wait_queryable(tool, keys.command("arm", "stop"))
     try:
         start = time.monotonic()
         with pytest.raises(LinkLostError, match=r"lost the link to host 'rt-pc' \(arm\)"):
