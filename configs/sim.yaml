@@ -79,8 +79,9 @@ safety:
   retract_m: 0.05
   # During a motion the F/T stream on the arm's host may be this old at most (s), or the motion stops: 0.05
   # on a real rig. The sim box, its reader and the physics are Python threads sharing this machine's CPUs
-  # with everything else (a test run stalled them 0.6 s on 2 cores), so the sim rig allows 2 s.
-  ft_max_age_s: 2.0
+  # with everything else: CI's test run on 2 cores stalled them 0.6 s, and once (a bike_chain move) 2 s, so
+  # the sim rig allows 10 s (the most the field takes); tests of the watchdog set their own.
+  ft_max_age_s: 10.0
   on_violation: continue
   # The sim arm recovers from a reflex by itself before the retract (a real arm's default is off).
   auto_recover: true
