@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from machine import describe  # bench/machine.py (a script's folder is on sys.path)
 
 from virdo import losses as L
 from virdo.data import StepData, TrainingData, synthetic_training_data
@@ -58,11 +59,11 @@ from virdo.filter import (
     ParticleFilter,
     RefineConfig,
     RefineEngine,
-    _native_bf16,
 )
 from virdo.mesh import MeshError, surface_points
 from virdo.metrics import chamfer_terms_x1e3, wrench_errors
 from virdo.model import Virdo, VirdoConfig
+from virdo.refine import _native_bf16, keep_freed_memory
 
 
 def _sync(device: torch.device) -> None:
@@ -164,9 +165,10 @@ def _paper_model(device: torch.device) -> Virdo:
 
 def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     data = synthetic_training_data(
-        1, 1, 0, 2, surface_points=4000, off_points=2000, cloud_points=3000, seed=0
+        1, 1, 0, 4, surface_points=4000, off_points=2000, cloud_points=3000, seed=0
     )
-    step = data.train_trajectories[0].steps[1]
+    traj = data.train_trajectories[0]
+    step, step2 = traj.steps[1], traj.steps[2]
     model = _paper_model(device)
     alpha = model.object_code(0).detach()
     nominal = data.objects[0].points
@@ -174,6 +176,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     rng = np.random.default_rng(0)
     c0 = torch.from_numpy(rng.normal(0, 0.01, (n, lc)).astype(np.float32)).to(device)
     rcfg = RefineConfig(epochs=args.epochs, points=args.points)
+    fast = RefineConfig.fast(epochs=args.epochs, points=args.points, object_grid=args.grid)
     cloud_t = torch.from_numpy(step.cloud).to(device)
     normals_t = torch.from_numpy(step.normals).to(device)
     f_t, p_t = torch.from_numpy(step.wrench).to(device), torch.from_numpy(step.pose).to(device)
@@ -198,6 +201,11 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
         variants[f"engine {auto}, no normal term"] = RefineEngine(
             model, alpha, nominal, replace(rcfg, dtype=auto, normal_term=False), rng
         )
+    t0 = time.perf_counter()
+    gridded = RefineEngine(model, alpha, nominal, replace(rcfg, dtype=auto, object_grid=args.grid), rng)
+    table = gridded.obj.table
+    grid_build = time.perf_counter() - t0
+    variants[f"engine {auto}, O from the {args.grid}^3 grid"] = gridded
     if auto != "float32":  # the bf16 products against float32: the same loss on the same points
         e0 = replace(rcfg, epochs=0)
         l32 = RefineEngine(model, alpha, nominal, replace(e0, dtype="float32"), np.random.default_rng(5))
@@ -208,50 +216,65 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
             f"L_geo per particle, {auto} vs float32: "
             f"max relative difference {((a16 - a32).abs() / a32).max():.2e}"
         )
-    pf = ParticleFilter(model, alpha, nominal, FilterConfig(particles=n, refine=rcfg), seed=0)
-    variants[f"filter step (engine {auto})"] = pf
+    e0 = replace(rcfg, epochs=0, dtype=auto)
+    ex = RefineEngine(model, alpha, nominal, e0, np.random.default_rng(5))
+    gr = RefineEngine(model, alpha, nominal, replace(e0, object_grid=args.grid), np.random.default_rng(5))
+    lx = ex.refine(c0, step.wrench, step.pose, step.cloud, step.normals).loss
+    lg = gr.refine(c0, step.wrench, step.pose, step.cloud, step.normals).loss
+    print(
+        f"L_geo per particle, O from the {args.grid}^3 grid vs the network: max relative difference "
+        f"{((lg - lx).abs() / lx).max():.2e}; grid built near the nominal surface in {grid_build:.1f} s "
+        f"({table.built} bricks of 8^3 cells, {table.memory_bytes / 1e6:.0f} MB; once per object and model)"
+    )
+    variants[f"filter step (engine {auto})"] = ParticleFilter(
+        model, alpha, nominal, FilterConfig(particles=n, refine=rcfg), seed=0
+    )
+    variants[f"filter step, fast (grid + {fast.warm_epochs} warm epochs)"] = ParticleFilter(
+        model, alpha, nominal, FilterConfig(particles=n, refine=replace(fast, dtype=auto)), seed=0
+    )
 
     def run(v: Any) -> dict[str, float]:
+        """One timed step of variant ``v``: its wall and CPU seconds, page faults and breakdown. A filter
+        runs step t = 1 (after an untimed t = 0, so its propagated particles are warm)."""
         if v == "baseline":
-            return baseline_refine(
-                model, alpha, c0, f_t, p_t, cloud_t, normals_t, nominal_t, rcfg, rng, device
-            )
+            with _Clock(device) as clk:
+                pr = baseline_refine(
+                    model, alpha, c0, f_t, p_t, cloud_t, normals_t, nominal_t, rcfg, rng, device
+                )
+            return {"wall": clk.wall, "cpu": clk.cpu, "faults": clk.faults, **pr}
         eng = v.engine if isinstance(v, ParticleFilter) else v
-        before = dict(eng.timings)
-        t0 = time.perf_counter()
         if isinstance(v, ParticleFilter):
             v.reset()
             v.estimate(step)
-            v.predict(step.action)
-        else:
-            v.refine(c0, step.wrench, step.pose, step.cloud, step.normals)
-        _sync(device)
-        wall = time.perf_counter() - t0
+            v.predict(step2.action, next_pose=step2.pose)
+        before = dict(eng.timings)
+        with _Clock(device) as clk:
+            if isinstance(v, ParticleFilter):
+                v.estimate(step2)
+                v.predict(traj.steps[3].action, next_pose=traj.steps[3].pose)
+            else:
+                v.refine(c0, step.wrench, step.pose, step.cloud, step.normals)
         d = {k: eng.timings[k] - before[k] for k in eng.timings}
         main = d["hyper"] + d["sdf"] + d["backward_sdf"] + d["backward_hyper"]
         return {
+            "wall": clk.wall,
+            "cpu": clk.cpu,
+            "faults": clk.faults,
+            "epochs": eng.last_particle_epochs / n,
             "hyper": d["hyper"],
             "sdf": d["sdf"],
             "backward": d["backward_sdf"] + d["backward_hyper"],
-            "other": wall - main,  # loss terms, Adam (and the filter's own work)
+            "other": clk.wall - main,  # loss terms, Adam (and the filter's own work)
         }
 
-    for v in variants.values():  # warm-up (allocator, oneDNN kernels)
+    for v in variants.values():  # warm-up (allocator, oneDNN kernels, the grid's lazily built bricks)
         run(v)
-    walls: dict[str, list[float]] = {k: [] for k in variants}
-    cpus: dict[str, list[float]] = {k: [] for k in variants}
-    faults: dict[str, list[int]] = {k: [] for k in variants}
-    parts: dict[str, dict[str, list[float]]] = {k: {} for k in variants}
+    got: dict[str, dict[str, list[float]]] = {k: {} for k in variants}
     load0 = os.getloadavg()
     for _ in range(args.repeats):
         for name, v in variants.items():
-            with _Clock(device) as clk:
-                pr = run(v)
-            walls[name].append(clk.wall)
-            cpus[name].append(clk.cpu)
-            faults[name].append(clk.faults)
-            for k, val in pr.items():
-                parts[name].setdefault(k, []).append(val)
+            for k, val in run(v).items():
+                got[name].setdefault(k, []).append(val)
     load1 = os.getloadavg()
     threads = torch.get_num_threads()
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {threads} threads"
@@ -261,22 +284,28 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
         f"median (min) of {args.repeats}; load average {load0[0]:.1f} -> {load1[0]:.1f}"
     )
     print(
-        f"  {'variant':42s} {'wall s':>15s} {'cpu s/thread':>12s}  "
+        f"  {'variant':46s} {'wall s':>15s} {'cpu s/thread':>12s} {'epochs':>6s} "
         f"{'hyper':>7s} {'sdf':>7s} {'backward':>8s} {'other':>7s} {'faults':>7s}"
     )
-    base = statistics.median(walls[next(iter(variants))])
+    base = statistics.median(got[next(iter(variants))]["wall"])
     for name in variants:
-        w_med, w_min = statistics.median(walls[name]), min(walls[name])
-        cpu = statistics.median(cpus[name]) / (threads if device.type == "cpu" else 1)
+        g = got[name]
+        w_med, w_min = statistics.median(g["wall"]), min(g["wall"])
+        cpu = statistics.median(g["cpu"]) / (threads if device.type == "cpu" else 1)
+        ep = f"{statistics.median(g['epochs']):6.2f}" if "epochs" in g else f"{args.epochs:6d}"
         br = "".join(
-            f" {statistics.median(parts[name][k]):{8 if k == 'backward' else 7}.3f}"
+            f" {statistics.median(g[k]):{8 if k == 'backward' else 7}.3f}"
             for k in ("hyper", "sdf", "backward", "other")
-            if k in parts[name]
+            if k in g
         )
-        br += f" {int(statistics.median(faults[name])):7d}"
+        br += f" {int(statistics.median(g['faults'])):7d}"
         speed = f"  x{base / w_med:.1f}" if args.baseline and name != next(iter(variants)) else ""
-        print(f"  {name:42s} {w_med:7.3f} ({w_min:5.3f}) {cpu:12.3f} {br}{speed}")
-    print("  goal: <= 0.7 s per step on this 2-core CPU (the paper: 0.7 s on an A6000)")
+        print(f"  {name:46s} {w_med:7.3f} ({w_min:5.3f}) {cpu:12.3f} {ep} {br}{speed}")
+    print(
+        "  epochs: mean Refine epochs per particle (a filter's warm particles run fewer: "
+        "RefineConfig.warm_epochs); the filter rows time step t = 1"
+    )
+    print("  goal: <= 1.0 s per filter step on a 2-core AVX2 CPU (the paper: 0.7 s on an A6000)")
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -355,8 +384,9 @@ def bench_chamfer(args: argparse.Namespace, device: torch.device) -> None:
         alpha = model.object_code(tr.object_index).detach()
         rigid += [cd(NominalSDF(model, alpha), truth(s)) for s in tr.steps]
     print(f"  rigid body (nominal shape)               est {fmt(rigid)}")
-    for epochs in (0, args.epochs, 3 * args.epochs):
-        fcfg = FilterConfig(particles=args.particles, refine=RefineConfig(epochs=epochs, points=args.points))
+    est_of: dict[str, float] = {}
+    for label, rc in _chamfer_variants(args):
+        fcfg = FilterConfig(particles=args.particles, refine=rc)
         est, pred, wr, secs = [], [], [], []
         for tr in data.test_trajectories:
             pf = ParticleFilter(model, tr.object_index, data.objects[tr.object_index].points, fcfg, seed=0)
@@ -369,10 +399,97 @@ def bench_chamfer(args: argparse.Namespace, device: torch.device) -> None:
                     pred.append(cd(st.prediction.sdf, truth(tr.steps[t + 1])))
                     wr.append((st.prediction.wrench.cpu().numpy(), tr.steps[t + 1].wrench))
         we = wrench_errors(np.stack([a for a, _ in wr]), np.stack([b for _, b in wr]))
+        est_of[label] = float(np.nanmean(np.asarray(est)[:, 0]))
         print(
-            f"  filter, e = {epochs:2d} epochs{'':19s}est {fmt(est)}  pred {fmt(pred)}  "
+            f"  filter, {label:32s}est {fmt(est)}  pred {fmt(pred)}  "
             f"wrench pred {we.wrench_norm_mean:.3f}  ({np.mean(secs):.3f} s/step)"
         )
+    _fast_vs_exact(est_of, args)
+
+
+def _chamfer_variants(args: argparse.Namespace) -> list[tuple[str, RefineConfig]]:
+    """The Refine settings the Chamfer checks compare: e = 0, the exact step, the fast one, e = 3e."""
+    fast = RefineConfig.fast(epochs=args.epochs, points=args.points, object_grid=args.grid)
+    return [
+        ("e = 0 epochs", RefineConfig(epochs=0, points=args.points)),
+        (f"e = {args.epochs} epochs (exact)", RefineConfig(epochs=args.epochs, points=args.points)),
+        (f"e = {args.epochs}, fast (grid, warm {fast.warm_epochs})", fast),
+        (f"e = {3 * args.epochs} epochs", RefineConfig(epochs=3 * args.epochs, points=args.points)),
+    ]
+
+
+def _fast_vs_exact(est_of: dict[str, float], args: argparse.Namespace) -> None:
+    labels = [label for label, _ in _chamfer_variants(args)]
+    exact, fast = est_of[labels[1]], est_of[labels[2]]
+    rel = (fast - exact) / exact
+    verdict = "within" if abs(rel) <= 0.02 else "OUTSIDE"
+    print(f"  fast vs exact estimation Chamfer: {rel:+.2%} ({verdict} the 2 % goal)")
+
+
+def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
+    """The Chamfer check on recorded trajectories with a trained run (``--recorded RUN DATA``): the test
+    split as ``rig eval`` reads it (its occlusion), estimation Chamfer of each Refine setting and the rigid
+    nominal shape beside them."""
+    from virdo.dataset import read_split
+    from virdo.evaluate import EvalConfig, _visible, latent_std, load_trajectories
+    from virdo.train import load_run
+
+    run, recordings = Path(args.recorded[0]), Path(args.recorded[1])
+    model, ckpt = load_run(run, device)
+    ecfg = EvalConfig(max_trajectories=args.max_trajectories, train_trajectories=0)
+    objects, trajs = load_trajectories(
+        recordings, list(ckpt["object_ids"]), read_split(run), ecfg, lambda _: None
+    )
+    trajs = [t for t in trajs if t.split == "test"]
+    if not trajs:
+        raise SystemExit(f"--recorded: {recordings} has no test trajectories for {run}")
+    base = ecfg.filter_config(latent_std(model))
+
+    def cd(sdf: Any, gt: np.ndarray) -> float:
+        try:
+            pts = surface_points(sdf, 5600, args.resolution, rng=np.random.default_rng(0), device=device)
+        except MeshError:
+            return float("nan")
+        ab, ba = chamfer_terms_x1e3(pts, gt)
+        return ab + ba
+
+    print(
+        f"Chamfer x1e3 on recorded test trajectories ({run.name} on {recordings.name}: {len(trajs)} "
+        f"trajectories, {sum(len(t.steps) for t in trajs)} steps, {ecfg.occlusion:.0%} occlusion, marching "
+        f"cubes {args.resolution}^3):"
+    )
+    rigid = [
+        cd(
+            NominalSDF(model, model.object_code(objects[tr.object_id].model_index).detach()),
+            tr.truth[t].surface,
+        )
+        for tr in trajs
+        for t in range(len(tr.steps))
+    ]
+    print(f"  rigid body (nominal shape)               est {np.nanmean(rigid):7.3f}")
+    est_of: dict[str, float] = {}
+    for label, rc in _chamfer_variants(args):
+        fcfg = replace(base, refine=replace(rc, lr=base.refine.lr))
+        est, secs, epochs = [], [], []
+        for tr in trajs:
+            obj = objects[tr.object_id]
+            alpha = model.object_code(obj.model_index).detach()
+            pf = ParticleFilter(model, alpha, obj.points, fcfg, seed=0)
+            vis = _visible(tr, obj, ecfg)
+            for t, s in enumerate(tr.steps):
+                t0 = time.perf_counter()
+                e = pf.estimate(s, cloud=vis[t][0], normals=vis[t][1])
+                if t + 1 < len(tr.steps):
+                    pf.predict(tr.steps[t + 1].action, next_pose=tr.steps[t + 1].pose)
+                secs.append(time.perf_counter() - t0)
+                epochs.append(pf.engine.last_particle_epochs / fcfg.particles)
+                est.append(cd(e.sdf, tr.truth[t].surface))
+        est_of[label] = float(np.nanmean(est))
+        print(
+            f"  filter, {label:32s}est {np.nanmean(est):7.3f} ({np.nanstd(est):.3f})  "
+            f"{np.mean(secs):.3f} s/step, {np.mean(epochs):.2f} epochs per particle"
+        )
+    _fast_vs_exact(est_of, args)
 
 
 def main() -> None:
@@ -388,16 +505,33 @@ def main() -> None:
     ap.add_argument("--chamfer", action="store_true", help="also the synthetic Chamfer run (tiny preset)")
     ap.add_argument("--stage2", type=int, default=30, help="stage-2 epochs of the tiny model (--chamfer)")
     ap.add_argument("--resolution", type=int, default=96, help="marching-cubes grid for --chamfer")
+    ap.add_argument("--grid", type=int, default=256, help="cells per axis of the fast step's O grid")
+    ap.add_argument(
+        "--recorded",
+        nargs=2,
+        metavar=("RUN", "DATA"),
+        help="also the Chamfer check on recorded test trajectories with a trained run (rig train's folder)",
+    )
+    ap.add_argument("--max-trajectories", type=int, default=1, help="per object, for --recorded (default 1)")
     args = ap.parse_args()
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: CUDA is not available on this machine")
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_freed_memory()  # the allocator setting an application running Refine makes (virdo.refine)
+    print(describe())
+    if device.type == "cpu":
+        from virdo.native import build_flags, kernels
+
+        how = "built with " + " ".join(build_flags()) if kernels() is not None else "none (PyTorch ops)"
+        print(f"fused Refine kernels: {how}")
     if args.timing:
         bench_step(args, device)
     if args.chamfer:
         bench_chamfer(args, device)
+    if args.recorded:
+        bench_recorded(args, device)
 
 
 if __name__ == "__main__":

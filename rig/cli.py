@@ -352,6 +352,9 @@ def eval_cmd(
     Example: ``rig train recordings/ --with-ablation --out runs/a`` then ``rig eval runs/a recordings/``
     """
     from virdo.evaluate import EvalConfig, evaluate, format_main_tables
+    from virdo.refine import keep_freed_memory
+
+    keep_freed_memory()  # this process runs Refine for minutes: keep freed activation buffers (virdo.refine)
 
     cfg = EvalConfig(
         particles=particles,

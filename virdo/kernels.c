@@ -103,3 +103,64 @@ void rig_bias_relu(int64_t B, int64_t R, int64_t P, uint16_t *restrict x, const 
         }
     }
 }
+
+/* rig_small_k in float32 throughout (the float32 path of Refine): out float32 (B, R, P) contiguous; mask
+   float32 (B, R, P), keep where > 0; otherwise as rig_small_k. */
+int rig_small_k_f32(int64_t B, int64_t R, int64_t K, int64_t P, const float *restrict w,
+                    const float *restrict u, int64_t u_bstride, const float *restrict bias,
+                    const float *restrict mask, int relu, float *restrict out) {
+    if (K < 1 || K > 8) return -1;
+    for (int64_t b = 0; b < B; ++b) {
+        const float *ub = u + b * u_bstride;
+        for (int64_t r = 0; r < R; ++r) {
+            const int64_t row = b * R + r;
+            const float *wr = w + row * K;
+            const float c = bias ? bias[row] : 0.0f;
+            float *o = out + row * P;
+            if (K == 3) {
+                const float w0 = wr[0], w1 = wr[1], w2 = wr[2];
+                const float *u0 = ub, *u1 = ub + P, *u2 = ub + 2 * P;
+                if (mask) {
+                    const float *m = mask + row * P;
+                    for (int64_t p = 0; p < P; ++p) {
+                        const float v = c + w0 * u0[p] + w1 * u1[p] + w2 * u2[p];
+                        o[p] = m[p] > 0.0f ? v : 0.0f;
+                    }
+                } else if (relu) {
+                    for (int64_t p = 0; p < P; ++p) {
+                        const float a = c + w0 * u0[p] + w1 * u1[p] + w2 * u2[p];
+                        o[p] = a > 0.0f ? a : 0.0f;
+                    }
+                } else {
+                    for (int64_t p = 0; p < P; ++p) o[p] = c + w0 * u0[p] + w1 * u1[p] + w2 * u2[p];
+                }
+                continue;
+            }
+            const float *m = mask ? mask + row * P : 0;
+            for (int64_t p = 0; p < P; ++p) o[p] = c;
+            for (int64_t k = 0; k < K; ++k) {
+                const float wk = wr[k];
+                const float *uk = ub + k * P;
+                for (int64_t p = 0; p < P; ++p) o[p] += wk * uk[p];
+            }
+            if (m) {
+                for (int64_t p = 0; p < P; ++p) o[p] = m[p] > 0.0f ? o[p] : 0.0f;
+            } else if (relu) {
+                for (int64_t p = 0; p < P; ++p) o[p] = o[p] > 0.0f ? o[p] : 0.0f;
+            }
+        }
+    }
+    return 0;
+}
+
+/* rig_bias_relu for float32 x. */
+void rig_bias_relu_f32(int64_t B, int64_t R, int64_t P, float *restrict x, const float *restrict bias) {
+    for (int64_t row = 0; row < B * R; ++row) {
+        float *xr = x + row * P;
+        const float c = bias[row];
+        for (int64_t p = 0; p < P; ++p) {
+            const float a = xr[p] + c;
+            xr[p] = a > 0.0f ? a : 0.0f;
+        }
+    }
+}

@@ -7,7 +7,8 @@ one pass (``kernels.c`` says what each computes); :mod:`virdo.filter` uses them 
 back to PyTorch ops when they are not available.
 
 **Build.** On first use :func:`kernels` compiles ``kernels.c`` with the C compiler (``$CC``, else ``cc``,
-``gcc`` or ``clang``; ``-O3 -march=native``) into a shared library in the cache directory
+``gcc`` or ``clang``; ``-O3 -march=native``, or ``-march=x86-64-v3`` under ``ATEN_CPU_CAPABILITY=avx2``:
+:func:`build_flags`) into a shared library in the cache directory
 (``$RIG_CACHE_DIR``, else ``$XDG_CACHE_HOME/rig``, else ``~/.cache/rig``), named by a hash of the source,
 the compiler's version, the flags and this CPU's model and feature flags, so a library is never loaded on a
 machine it was not built for. It takes well under a second; later processes load the built file.
@@ -39,7 +40,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["NativeKernels", "cache_dir", "kernels", "private_folder"]
+__all__ = ["NativeKernels", "build_flags", "cache_dir", "kernels", "private_folder"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,12 @@ class NativeKernels:
         self._bias_relu = lib.rig_bias_relu
         self._bias_relu.argtypes = [_i64, _i64, _i64, _ptr, _ptr]
         self._bias_relu.restype = None
+        self._small_k_f32 = lib.rig_small_k_f32
+        self._small_k_f32.argtypes = self._small_k.argtypes
+        self._small_k_f32.restype = ctypes.c_int
+        self._bias_relu_f32 = lib.rig_bias_relu_f32
+        self._bias_relu_f32.argtypes = self._bias_relu.argtypes
+        self._bias_relu_f32.restype = None
 
     def small_k(
         self,
@@ -85,12 +92,16 @@ class NativeKernels:
         bias: Tensor | None = None,
         mask: Tensor | None = None,
         relu: bool = False,
+        dtype: torch.dtype = torch.bfloat16,
     ) -> Tensor:
-        """``post(bias + w @ u)`` as a new bfloat16 ``(B, R, P)`` tensor, computed in float32.
+        """``post(bias + w @ u)`` as a new ``(B, R, P)`` tensor of ``dtype`` (bfloat16 or float32), computed
+        in float32.
 
         ``w (B, R, K)`` float32 with ``K <= 8``; ``u (B, K, P)`` or ``(1, K, P)`` (shared) float32; ``bias
-        (B, R)`` float32; ``post``: keep where ``mask (B, R, P)`` bfloat16 ``> 0`` (ReLU's backward), else
-        ``relu``, else nothing."""
+        (B, R)`` float32; ``post``: keep where ``mask (B, R, P)`` (of ``dtype``) ``> 0`` (ReLU's backward),
+        else ``relu``, else nothing."""
+        if dtype not in (torch.bfloat16, torch.float32):
+            raise ValueError(f"small_k: dtype must be bfloat16 or float32, got {dtype}")
         b, r, k = w.shape
         if u.dim() != 3 or u.shape[1] != k or u.shape[0] not in (1, b):
             raise ValueError(f"small_k: u must be (B | 1, {k}, P), got {tuple(u.shape)}")
@@ -100,9 +111,9 @@ class NativeKernels:
         if bias is not None:
             _check(bias, torch.float32, (b, r), "bias")
         if mask is not None:
-            _check(mask, torch.bfloat16, (b, r, p), "mask")
-        out = torch.empty(b, r, p, dtype=torch.bfloat16)
-        rc = self._small_k(
+            _check(mask, dtype, (b, r, p), "mask")
+        out = torch.empty(b, r, p, dtype=dtype)
+        rc = (self._small_k if dtype == torch.bfloat16 else self._small_k_f32)(
             b,
             r,
             k,
@@ -120,11 +131,13 @@ class NativeKernels:
         return out
 
     def bias_relu_(self, x: Tensor, bias: Tensor) -> Tensor:
-        """``x = relu(x + bias[..., None])`` in place: ``x (B, R, P)`` bfloat16, ``bias (B, R)`` float32."""
+        """``x = relu(x + bias[..., None])`` in place: ``x (B, R, P)`` bfloat16 or float32, ``bias (B, R)``
+        float32."""
         b, r, p = x.shape
-        _check(x, torch.bfloat16, (b, r, p), "x")
+        f32 = x.dtype == torch.float32
+        _check(x, torch.float32 if f32 else torch.bfloat16, (b, r, p), "x")
         _check(bias, torch.float32, (b, r), "bias")
-        self._bias_relu(b, r, p, x.data_ptr(), bias.data_ptr())
+        (self._bias_relu_f32 if f32 else self._bias_relu)(b, r, p, x.data_ptr(), bias.data_ptr())
         return x
 
 
@@ -169,15 +182,26 @@ def _machine_id() -> str:
     return "\n".join(parts)
 
 
+def build_flags() -> list[str]:
+    """The compiler flags: :data:`FLAGS`, or with ``ATEN_CPU_CAPABILITY=avx2`` (PyTorch's own cap, how a
+    benchmark measures the AVX2 figure on a newer CPU) built for x86-64-v3 (AVX2 + FMA) instead of this
+    CPU's every extension."""
+    flags = list(FLAGS)
+    if platform.machine() in ("arm64", "aarch64"):
+        flags = [f for f in flags if not f.startswith("-mprefer-vector-width")]
+    elif os.environ.get("ATEN_CPU_CAPABILITY", "").lower() == "avx2":
+        flags = ["-march=x86-64-v3" if f == "-march=native" else f for f in flags]
+        flags = [f for f in flags if not f.startswith("-mprefer-vector-width")]
+    return flags
+
+
 def _load() -> NativeKernels | None:
     if platform.system() not in ("Linux", "Darwin") or platform.machine() not in _MACHINES:
         return None
     cc = _compiler()
     if cc is None or not SOURCE.is_file():
         return None
-    flags = list(FLAGS)
-    if platform.machine() in ("arm64", "aarch64"):
-        flags = [f for f in flags if not f.startswith("-mprefer-vector-width")]
+    flags = build_flags()
     try:
         version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):

@@ -29,11 +29,6 @@ from virdo.filter import (
     ParticleFilter,
     RefineConfig,
     RefineEngine,
-    _native_bf16,
-    _NearestNominal,
-    _PackedLinear,
-    _sdf_backward,
-    _sdf_forward,
     apply_action,
     infer_object_code,
     particle_weights,
@@ -42,6 +37,7 @@ from virdo.filter import (
 )
 from virdo.losses import LossOptions, LossWeights, nominal_loss
 from virdo.model import Virdo, VirdoConfig
+from virdo.refine import _native_bf16, _NearestNominal, _PackedLinear, _sdf_backward, _sdf_forward
 from virdo.train import TrainConfig, load_run, train
 
 
@@ -295,9 +291,9 @@ _FAULTS_SCRIPT = """
 import ctypes, resource, sys
 import torch
 if sys.argv[1] == "tuned":
-    from virdo.filter import _keep_freed_memory
-    _keep_freed_memory()
-    _keep_freed_memory()  # once per process: the second call is a no-op
+    from virdo.refine import keep_freed_memory
+    keep_freed_memory()
+    keep_freed_memory()  # once per process: the second call is a no-op
 else:  # glibc's default thresholds, held fixed (its dynamic mmap threshold depends on the heap's history)
     mallopt = ctypes.CDLL(None).mallopt
     mallopt(-3, 128 * 1024)  # M_MMAP_THRESHOLD
@@ -319,9 +315,9 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt only"
 )
 def test_freed_activations_are_reused_with_few_page_faults() -> None:
-    """The engine's allocator setting (:func:`_keep_freed_memory`) keeps freed few-MB buffers for reuse:
-    repeated chunk passes page-fault on (nearly) every page with glibc's default thresholds and on next to
-    none with it (each in a fresh process: the setting is process-wide)."""
+    """The allocator setting an application may make (:func:`virdo.refine.keep_freed_memory`) keeps freed
+    few-MB buffers for reuse: repeated chunk passes page-fault on (nearly) every page with glibc's default
+    thresholds and on next to none with it (each in a fresh process: the setting is process-wide)."""
     root = Path(__file__).resolve().parents[2]
 
     def faults(mode: str) -> int:
@@ -532,3 +528,112 @@ def test_object_code_inference_reduces_the_nominal_loss(trained: Virdo, data) ->
     assert _loss_with_code(trained, batch, 1, derived.alpha) < 0.9 * initial
     with pytest.raises(FilterError, match="points and normals"):
         infer_object_code(trained, obj.points, obj.normals[:10], steps=1)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The fast Refine: warm particles, the per-row Adam, the allocator left alone
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_per_row_adam_is_torch_adam_and_rows_that_sit_out_keep_their_state() -> None:
+    from virdo.refine import _Adam
+
+    rng = np.random.default_rng(3)
+    grads = [torch.from_numpy(rng.normal(0, 1, (5, 3)).astype(np.float32)) for _ in range(6)]
+    c0 = torch.from_numpy(rng.normal(0, 0.01, (5, 3)).astype(np.float32))
+    ref = c0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([ref], lr=2e-3)
+    mine = c0.clone()
+    adam = _Adam(mine, 2e-3)
+    for g in grads:
+        ref.grad = g.clone()
+        opt.step()
+        adam.step(g, None)
+    assert torch.allclose(mine, ref.detach(), rtol=0, atol=1e-7)
+    # rows 0 and 1 take part in every step, the others only in the first and the last: each row is the
+    # torch Adam of its own steps
+    mine = c0.clone()
+    adam = _Adam(mine, 2e-3)
+    some = torch.tensor([0, 1])
+    for i, g in enumerate(grads):
+        rows = None if i in (0, len(grads) - 1) else some
+        adam.step(g if rows is None else g[rows], rows)
+    for r in range(5):
+        steps = range(len(grads)) if r < 2 else (0, len(grads) - 1)
+        one = c0[r : r + 1].clone().requires_grad_(True)
+        o = torch.optim.Adam([one], lr=2e-3)
+        for i in steps:
+            one.grad = grads[i][r : r + 1].clone()
+            o.step()
+        assert torch.allclose(mine[r], one.detach()[0], rtol=0, atol=1e-7), r
+
+
+def test_warm_particles_run_their_epochs_and_every_loss_is_the_last_epochs(trained: Virdo, data) -> None:
+    step = data.test_trajectories[0].steps[1]
+    obj = data.objects[step.object_index]
+    alpha = trained.object_code(step.object_index)
+    c0 = torch.from_numpy(
+        np.random.default_rng(0).normal(0, 0.01, (6, trained.cfg.contact_dim)).astype(np.float32)
+    )
+    cfg = RefineConfig(epochs=5, warm_epochs=2, points=100, dtype="float32")
+    warm = torch.tensor([True, True, True, False, False, False])
+    eng = RefineEngine(trained, alpha, obj.points, cfg, np.random.default_rng(1))
+    res = eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=warm)
+    assert [h.shape[0] for h in eng.last_history] == [6, 3, 3, 3, 6]  # warm: epoch 0 and the last
+    assert eng.last_particle_epochs == 3 * 5 + 3 * 2
+    assert torch.equal(res.loss, eng.last_history[-1])  # one subsample for every particle's loss
+    assert all(v.shape == (6,) for v in res.terms.values())
+    # the cold particles' epochs are the same computation as without the schedule
+    full = RefineEngine(trained, alpha, obj.points, replace(cfg, warm_epochs=None), np.random.default_rng(1))
+    ref = full.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=warm)
+    assert full.last_particle_epochs == 30
+    assert torch.allclose(res.particles[3:], ref.particles[3:], atol=1e-6)
+    assert not torch.allclose(res.particles[:3], ref.particles[:3], atol=1e-9)
+    # every particle warm: the middle epochs have nobody to refine
+    eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=torch.ones(6, dtype=torch.bool))
+    assert [h.shape[0] for h in eng.last_history] == [6, 6] and eng.last_particle_epochs == 12
+    with pytest.raises(FilterError, match="one flag per particle"):
+        eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=torch.ones(4, dtype=torch.bool))
+
+
+def test_filter_marks_resampled_particles_warm_and_explorers_cold(trained: Virdo, data) -> None:
+    traj = data.test_trajectories[0]
+    obj = data.objects[traj.object_index]
+    fcfg = FilterConfig(particles=8, refine=RefineConfig.fast(epochs=3, points=100, object_grid=64))
+    pf = ParticleFilter(trained, traj.object_index, obj.points, fcfg, seed=0)
+    assert pf.warm is None
+    pf.estimate(traj.steps[0])
+    assert pf.engine.last_particle_epochs == 8 * 3  # t = 0: every particle cold
+    pf.predict(traj.steps[1].action, next_pose=traj.steps[1].pose)
+    assert pf.warm is not None and pf.warm.tolist() == [False, False] + [True] * 6  # 25 % explorers first
+    pf.estimate(traj.steps[1])
+    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 2  # the warm ones: the first epoch and the last
+    pf.reset()
+    assert pf.warm is None
+
+
+_ALLOCATOR_SCRIPT = """
+import sys
+import numpy as np
+from tests.support import frozen_tiny_model
+from virdo.data import synthetic_training_data
+from virdo.filter import FilterConfig, ParticleFilter, RefineConfig
+import virdo.refine
+data = synthetic_training_data(1, 1, 0, 2, surface_points=300, off_points=300, cloud_points=200, seed=0)
+model = frozen_tiny_model()
+cfg = FilterConfig(particles=4, refine=RefineConfig(epochs=1))
+pf = ParticleFilter(model, 0, data.objects[0].points, cfg)
+pf.estimate(data.train_trajectories[0].steps[0])
+print(virdo.refine._MALLOC_TUNED)
+"""
+
+
+def test_the_library_leaves_the_process_allocator_alone() -> None:
+    """Building and running a filter changes no process-wide malloc setting (a fresh process: the flag is
+    set only by :func:`virdo.refine.keep_freed_memory`, which applications call)."""
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, "-c", _ALLOCATOR_SCRIPT], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"

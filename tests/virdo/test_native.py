@@ -13,7 +13,7 @@ import torch
 
 from tests.support import frozen_tiny_model
 from virdo import native
-from virdo.filter import RefineConfig, RefineEngine, _mask_, _native_bf16
+from virdo.refine import RefineConfig, RefineEngine, _mask_, _native_bf16
 
 needs_cc = pytest.mark.skipif(native._compiler() is None, reason="no C compiler on this machine")
 
@@ -63,6 +63,27 @@ def test_small_k_mask_is_the_torch_mask(kern: native.NativeKernels) -> None:
     assert (got - ref).abs().max().item() <= 0.02 * ref.abs().max().item()
 
 
+@pytest.mark.parametrize("k", [3, 4])
+def test_small_k_in_float32_is_the_float32_product(kern: native.NativeKernels, k: int) -> None:
+    """The float32 path's kernels: the same sums as PyTorch's float32 product, mask and ReLU."""
+    gen = torch.Generator().manual_seed(10 + k)
+    b, r, p = 3, 17, 600
+    w, u = torch.randn(b, r, k, generator=gen), torch.randn(b, k, p, generator=gen)
+    bias, h = torch.randn(b, r, generator=gen), torch.randn(b, r, p, generator=gen)
+    prod = torch.bmm(w, u)
+    f32 = torch.float32
+    for got, want in (
+        (kern.small_k(w, u, dtype=f32), prod),
+        (kern.small_k(w, u, bias=bias, relu=True, dtype=f32), (prod + bias[:, :, None]).relu()),
+        (kern.small_k(w, u, mask=h, dtype=f32), prod * (h > 0)),
+        (kern.small_k(w, u[:1], dtype=f32), torch.bmm(w, u[:1].expand(b, -1, -1))),
+    ):
+        assert got.dtype == f32 and torch.allclose(got, want, rtol=1e-5, atol=1e-5)
+    x = torch.randn(b, r, p, generator=gen)
+    want = (x + bias[:, :, None]).relu()
+    assert torch.allclose(kern.bias_relu_(x, bias), want, rtol=1e-6, atol=1e-6)
+
+
 def test_bias_relu_in_place(kern: native.NativeKernels) -> None:
     gen = torch.Generator().manual_seed(2)
     x = torch.randn(2, 5, 700, generator=gen).to(torch.bfloat16)
@@ -88,7 +109,11 @@ def test_bad_arguments_are_refused_before_any_memory_is_touched(kern: native.Nat
     with pytest.raises(ValueError, match="not supported"):
         kern.small_k(torch.randn(1, 2, 9), torch.randn(1, 9, 4))
     with pytest.raises(ValueError, match="argument x"):
-        kern.bias_relu_(torch.zeros(1, 2, 3), torch.zeros(1, 2))
+        kern.bias_relu_(torch.zeros(1, 2, 3, dtype=torch.float64), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="argument mask"):
+        kern.small_k(w, u, mask=torch.zeros(2, 4, 10).to(torch.bfloat16), dtype=torch.float32)
+    with pytest.raises(ValueError, match="dtype must be"):
+        kern.small_k(w, u, dtype=torch.float16)
 
 
 @needs_cc
@@ -136,10 +161,11 @@ def test_a_broken_compiler_is_a_warning_not_a_crash(tmp_path, monkeypatch, caplo
     assert "not built" in caplog.text
 
 
-def test_refine_with_and_without_fused_kernels_agree(kern: native.NativeKernels) -> None:
-    """Same particles (up to bf16 rounding) with the kernels and with the PyTorch ops they replace; the
-    float32 path never uses them."""
-    if not _native_bf16(torch.device("cpu")):
+@pytest.mark.parametrize("dtype", ["bfloat16", "float32"])
+def test_refine_with_and_without_fused_kernels_agree(kern: native.NativeKernels, dtype: str) -> None:
+    """Same particles with the kernels and with the PyTorch ops they replace (bfloat16: up to its rounding;
+    float32: up to the order of the sums)."""
+    if dtype == "bfloat16" and not _native_bf16(torch.device("cpu")):
         pytest.skip("no native bfloat16 on this CPU")
     model = frozen_tiny_model(num_objects=1, num_contact_latents=2)
     cfg = model.cfg
@@ -150,16 +176,15 @@ def test_refine_with_and_without_fused_kernels_agree(kern: native.NativeKernels)
     pose = np.array([0.4, 0, 0.1, 0, 0, 0, 1], np.float32)
     out = {}
     for fused in (True, False):
-        rc = RefineConfig(epochs=3, points=100, dtype="bfloat16", fused_kernels=fused)
+        rc = RefineConfig(epochs=3, points=100, dtype=dtype, fused_kernels=fused)
         eng = RefineEngine(model, model.object_code(0), cloud, rc, np.random.default_rng(1))
         assert (eng.obj.kernels is not None) == fused
         out[fused] = eng.refine(c0, np.ones(6, np.float32), pose, cloud, normals)
     moved = np.abs(out[False].particles.numpy() - c0).max()
     assert moved > 1e-4
-    assert np.abs(out[True].particles.numpy() - out[False].particles.numpy()).max() <= 0.05 * moved
-    assert torch.allclose(out[True].loss, out[False].loss, rtol=0.02)
-    f32 = RefineEngine(model, model.object_code(0), cloud, RefineConfig(dtype="float32"))
-    assert f32.obj.kernels is None
+    tol = 0.05 if dtype == "bfloat16" else 1e-3
+    assert np.abs(out[True].particles.numpy() - out[False].particles.numpy()).max() <= tol * moved
+    assert torch.allclose(out[True].loss, out[False].loss, rtol=0.02 if dtype == "bfloat16" else 1e-5)
 
 
 def test_compiler_lookup_prefers_cc_env(monkeypatch) -> None:
@@ -293,3 +318,15 @@ def test_a_library_that_does_not_match_its_hash_is_never_loaded(
     )
     w, u = torch.ones(1, 1, 3), torch.ones(1, 3, 2)
     assert again.small_k(w, u).float().tolist() == [[[3.0, 3.0]]]
+
+
+def test_the_avx2_cap_builds_for_x86_64_v3(monkeypatch) -> None:
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    native_flags = native.build_flags()
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+    capped = native.build_flags()
+    if native.platform.machine() in ("x86_64", "AMD64"):
+        assert "-march=native" in native_flags and "-march=x86-64-v3" in capped
+        assert not any(f.startswith("-mprefer-vector-width") for f in capped)
+    else:
+        assert capped == native_flags
