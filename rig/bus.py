@@ -73,6 +73,12 @@ RESERVED_NAMES = ("alive", "commander")
 _LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
 
+#: Key chunks under ``rig/<rig>/`` that carry derived data, not device streams (no device may be named so;
+#: rig/config.py refuses it): the steps of the collecting process and the live estimates.
+DERIVED_STEPS = "steps"
+DERIVED_ESTIMATE = "estimate"
+
+
 class Keys:
     """Key expressions of one rig."""
 
@@ -104,6 +110,25 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    @property
+    def steps(self) -> str:
+        """The collecting process's ``StepRecord`` of every step (``rig collect``), for ``rig estimate``."""
+        return f"{self.prefix}/{DERIVED_STEPS}"
+
+    def estimate(self, name: str) -> str:
+        """A live estimate stream (``rig collect --live``, ``rig estimate``): ``rig/<rig>/estimate/<n>``."""
+        return f"{self.prefix}/{DERIVED_ESTIMATE}/{name}"
+
+    @property
+    def all_estimates(self) -> str:
+        return f"{self.prefix}/{DERIVED_ESTIMATE}/**"
+
+    def is_derived(self, key: str) -> bool:
+        """Whether ``key`` carries what a process derived from the recording (steps, estimates), not a
+        device's stream: the recorder writes those itself as derived channels and does not copy them."""
+        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
+        return rest == DERIVED_STEPS or rest.startswith(DERIVED_ESTIMATE + "/")
 
     def device_of_alive(self, key: str) -> str:
         return key.rsplit("/", 1)[-1]

@@ -134,6 +134,80 @@ def up(
     typer.echo("rig up: stopped", err=True)
 
 
+LiveParticles = Annotated[
+    int, typer.Option("--live-particles", help="Live estimation: particles (the paper's 40).")
+]
+LiveEpochs = Annotated[
+    int, typer.Option("--live-epochs", help="Live estimation: Refine epochs per step (the paper's 10).")
+]
+LiveResolution = Annotated[
+    int, typer.Option("--live-resolution", help="Live estimation: marching-cubes samples per axis.")
+]
+FoxglovePort = Annotated[
+    int | None,
+    typer.Option(
+        "--foxglove",
+        help="Serve a Foxglove live view (WebSocket) on this port: the cloud, frames, wrench and estimates.",
+        show_default=False,
+    ),
+]
+FoxgloveHost = Annotated[
+    str, typer.Option("--foxglove-host", help="The address the live view binds to (0.0.0.0: every one).")
+]
+
+
+@app.command("estimate")
+def estimate_cmd(
+    run: Annotated[Path, typer.Argument(help="A trained run folder (rig train).")],
+    rig: RigOption = None,
+    host: HostOption = None,
+    recordings: Annotated[
+        Path | None,
+        typer.Option(
+            "--recordings",
+            help="A recordings folder with the object's nominal scan (for Refine's correspondence term).",
+        ),
+    ] = None,
+    surface: Annotated[
+        str, typer.Option(help="What the tool touches: table (a contact line is found) or wok.")
+    ] = "table",
+    live_particles: LiveParticles = 40,
+    live_epochs: LiveEpochs = 10,
+    live_resolution: LiveResolution = 48,
+    foxglove: FoxglovePort = None,
+    foxglove_host: FoxgloveHost = "127.0.0.1",
+) -> None:
+    """Estimate live the steps of a rig that another process drives (rig collect publishes them on
+    rig/<rig>/steps); publish the estimates on rig/<rig>/estimate/... and, with --foxglove, to a live view.
+
+    Example: ``rig collect --protocol spatula_table`` in one terminal, ``rig estimate RUN --foxglove 8765``
+    in another. Ctrl-C stops.
+    """
+    import signal
+    import threading
+
+    from rig.estimate import estimate
+    from virdo.live import LiveConfig
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    counts = estimate(
+        run,
+        rig=rig,
+        host=host,
+        foxglove=foxglove,
+        foxglove_host=foxglove_host,
+        recordings=recordings,
+        surface=surface,
+        live_config=LiveConfig(particles=live_particles, epochs=live_epochs, resolution=live_resolution),
+        stop=stop,
+        say=typer.echo,
+    )
+    typer.echo(
+        f"estimate: {counts['steps']} step(s) of {counts['episodes']} episode(s), {counts['skipped']} skipped"
+    )
+
+
 @app.command("collect")
 def collect_cmd(
     protocol: Annotated[
@@ -166,14 +240,33 @@ def collect_cmd(
         ),
     ] = None,
     host: HostOption = None,
+    live: Annotated[
+        Path | None,
+        typer.Option(
+            "--live",
+            help="A trained run folder (rig train): estimate every step while it is recorded (the particle "
+            "filter), record the estimates in the episode and publish them on rig/<rig>/estimate/...",
+        ),
+    ] = None,
+    live_particles: LiveParticles = 40,
+    live_epochs: LiveEpochs = 10,
+    live_resolution: LiveResolution = 48,
+    foxglove: FoxglovePort = None,
+    foxglove_host: FoxgloveHost = "127.0.0.1",
 ) -> None:
     """Run a protocol on the rig and record it (one MCAP file per episode).
 
     Example: ``rig collect --protocol spatula_table --episodes 2`` then ``rig train recordings/``;
-    ``rig collect --protocol bike_chain --params chain.yaml`` with ``grid_n: 3`` in chain.yaml
+    ``rig collect --protocol bike_chain --params chain.yaml`` with ``grid_n: 3`` in chain.yaml;
+    ``rig collect --protocol spatula_table --live RUN --foxglove 8765`` estimates live (README: Live view).
     """
     from rig.collect import collect
 
+    live_config = None
+    if live is not None:
+        from virdo.live import LiveConfig
+
+        live_config = LiveConfig(particles=live_particles, epochs=live_epochs, resolution=live_resolution)
     result = collect(
         protocol,
         rig=rig,
@@ -186,6 +279,10 @@ def collect_cmd(
         split=split,
         params=params,
         host=host,
+        live=live,
+        live_config=live_config,
+        foxglove=foxglove,
+        foxglove_host=foxglove_host,
     )
     done = [e for e in result.episodes if not e["aborted"]]
     typer.echo(

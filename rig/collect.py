@@ -34,6 +34,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -55,6 +56,7 @@ from rig.errors import (
     RigError,
     SafetyError,
 )
+from rig.estimate import wrist_transform
 
 
 class Interrupted(RigError):
@@ -306,6 +308,10 @@ def collect(
     host: str | None = None,
     progress: bool = True,
     say=print,
+    live: Path | None = None,
+    live_config: Any = None,
+    foxglove: int | None = None,
+    foxglove_host: str = "127.0.0.1",
 ) -> CollectResult:
     """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input.
 
@@ -313,7 +319,13 @@ def collect(
     ``listen:`` endpoints the session uses (:func:`rig.bus.open_tool_session`).
 
     Protocol parameters: ``protocols/<name>.yaml``'s defaults, then the ``params`` YAML file (``--params``,
-    the same keys), then ``episodes``/``steps``/``split``; the result is recorded in session.yaml."""
+    the same keys), then ``episodes``/``steps``/``split``; the result is recorded in session.yaml.
+
+    ``live``: a trained run folder (``--live RUN``): every step is estimated while it is recorded
+    (:mod:`virdo.live`; ``live_config`` a :class:`virdo.live.LiveConfig`), the estimates recorded as derived
+    channels of the episode and published on ``rig/<rig>/estimate/...`` (:mod:`rig.estimate`). The run is
+    checked against the collection (its objects, the nominal scan's normalization, the action size) before
+    anything moves. ``foxglove``: serve a Foxglove live view on that port (``foxglove_host``, 127.0.0.1)."""
     from protocols.base import read_params_file
 
     cfg = load_config(rig)
@@ -333,8 +345,46 @@ def collect(
         session_dir, start_index = _check_resume(resume, protocol, object_id)
         out = session_dir.parent
     n_episodes = protocol.params.episodes
+    live_run = _live_run(live, live_config, protocol, object_id, out, session_dir if resume else None)
 
     session = bus.open_tool_session(cfg, host)
+    keys = bus.Keys(cfg.rig.name)
+    live_parts: list[Any] = []  # closed in reverse order at the end
+    try:
+        view = None
+        if foxglove is not None:
+            from rig.liveview import LiveView
+
+            view = LiveView(foxglove, foxglove_host)
+            live_parts.append(view)
+            say(
+                f"collect: Foxglove live view on {view.url} (Foxglove: Open connection -> Foxglove WebSocket)"
+            )
+        from rig.estimate import LiveOutputs, forward_wrench
+
+        outputs = LiveOutputs(session, keys, view)
+        live_parts.append(outputs)
+        steps_pub = bus.StreamPublisher(session, keys.steps, m.StepRecord)
+        live_parts.append(steps_pub)
+        if view is not None:
+            wrench_sub = forward_wrench(session, cfg, view)
+            if wrench_sub is not None:
+                live_parts.append(_Undeclare(wrench_sub))
+        estimator = None
+        if live_run is not None:
+            from virdo.live import LiveEstimator
+
+            estimator = LiveEstimator(live_run, [outputs], surface=protocol.surface, say=say)
+            live_parts.append(estimator)
+            say(
+                f"collect: live estimation of {object_id} with the run {live} "
+                f"({live_run.filter_config.particles} particles, {live_run.filter_config.refine.epochs} "
+                "refine epochs per step)"
+            )
+    except BaseException:
+        _close_all(live_parts)
+        session.close()
+        raise
     stop = threading.Event()
     previous = signal.getsignal(signal.SIGINT)
     if threading.current_thread() is threading.main_thread():
@@ -348,7 +398,9 @@ def collect(
         ):
             client = RigClient(session, cfg)
             monitor = SafetyMonitor(client)
-            run = _Run(cfg, client, monitor, watcher, seed, out, stop, progress, say)
+            run = _Run(
+                cfg, client, monitor, watcher, seed, out, stop, progress, say, estimator, outputs, steps_pub
+            )
             try:
                 normalization = None
                 nominal_session = None
@@ -384,8 +436,61 @@ def collect(
     finally:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, previous)
+        _close_all(live_parts)
         session.close()
     return result
+
+
+class _Undeclare:
+    def __init__(self, sub: Any) -> None:
+        self.sub = sub
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def _close_all(parts: list[Any]) -> None:
+    for part in reversed(parts):
+        with contextlib.suppress(Exception):
+            part.close()
+
+
+def _live_run(
+    live: Path | None,
+    live_config: Any,
+    protocol: Protocol,
+    object_id: str,
+    out: Path,
+    resumed: Path | None,
+) -> Any:
+    """The ``--live`` run checked against this collection (:meth:`virdo.live.LiveRun.load`), before anything
+    starts; ``None`` without ``--live``."""
+    if live is None:
+        return None
+    if not protocol.needs_contact:
+        raise ConfigError(
+            f"--live estimates contact protocols (spatula_table, wok), not {protocol.name}: the filter needs "
+            "the object's nominal scan"
+        )
+    nominal = _resumed_nominal(resumed, object_id) if resumed is not None else None
+    nominal = nominal or find_nominal(out, object_id)
+    if nominal is None:
+        raise ConfigError(
+            f"--live {live}: no complete nominal scan of {object_id} in {out}/, so the steps' normalization "
+            "is not known yet; collect into the recordings folder the run was trained from (--out), which "
+            "holds the scan its training used"
+        )
+    from virdo.live import LiveRun
+
+    action_range = getattr(protocol.params, "action_range", None)
+    return LiveRun.load(
+        live,
+        object_id,
+        normalization=load_normalization(nominal),
+        nominal_episode=nominal,
+        action_dim=len(action_range) if action_range is not None else None,
+        config=live_config,
+    )
 
 
 def _description(protocol: str, object_id: str) -> str:
@@ -427,6 +532,9 @@ class _Run:
     stop: threading.Event
     progress: bool
     say: Callable[[str], None]
+    live: Any = None  # virdo.live.LiveEstimator with --live
+    outputs: Any = None  # rig.estimate.LiveOutputs: where estimates go (and the live view's context)
+    steps_pub: Any = None  # every StepRecord on rig/<rig>/steps (for rig estimate)
 
 
 def _run_session(
@@ -448,6 +556,7 @@ def _run_session(
         EPISODE_NOMINAL_SHA256,
         EPISODE_SPLIT,
         EPISODE_SURFACE,
+        META_LIVE,
         SESSION_NOMINAL,
     )
 
@@ -491,7 +600,10 @@ def _run_session(
     if cfg.is_simulated:
         client.mount(object_id, protocol.surface)
     keys = bus.Keys(cfg.rig.name)
-    recorder = Recorder(client.session, keys, session_dir, static_frames=static_frames_from_config(cfg))
+    static_frames = static_frames_from_config(cfg)
+    recorder = Recorder(client.session, keys, session_dir, static_frames=static_frames)
+    if run.outputs is not None:
+        run.outputs.recorder = recorder
     total = (n_episodes - start_index) * protocol_steps(protocol)
     bar = _progress(total, protocol.name, object_id, progress)
     vanished: list[str] = []
@@ -512,18 +624,13 @@ def _run_session(
 
     def sink(record: m.StepRecord) -> None:
         recorder.add_step(record)
-        recorder.add_frames(
-            [
-                m.TransformStamped(
-                    record.header,
-                    "wrist",
-                    m.Transform(
-                        m.Vector3.from_array(record.wrist_pose.position.to_array()),
-                        record.wrist_pose.orientation,
-                    ),
-                )
-            ]
-        )
+        recorder.add_frames([wrist_transform(record)])
+        if run.steps_pub is not None:
+            run.steps_pub.publish(record, record.header.stamp.to_ns())
+        if run.outputs is not None:
+            run.outputs.show_step(record, static_frames)
+        if run.live is not None:
+            run.live.submit(record)  # never blocks: a step still waiting is replaced (and counted)
 
     try:
         for episode in range(start_index, n_episodes):
@@ -539,11 +646,14 @@ def _run_session(
                     **episode_meta,
                 },
             )
+            if run.live is not None:
+                run.live.start_episode(episode, protocol.surface)
             norm = normalization if normalization is not None else Normalization(1.0, np.zeros(3))
 
             def step_done(step: int, note: str, _episode: int = episode) -> None:
                 bar.update(1)
-                bar.set_postfix_str(f"ep {_episode} step {step} {note} | {rates(recorder.live())}")
+                live_note = f" | live skipped {run.live.skipped}" if run.live is not None else ""
+                bar.set_postfix_str(f"ep {_episode} step {step} {note} | {rates(recorder.live())}{live_note}")
                 if vanished:
                     raise LinkLostError(link_lost_reason(cfg, vanished))
                 doubled = recorder.live().multiple_publishers
@@ -589,6 +699,10 @@ def _run_session(
                 aborted = f"device: {err}"
             except ProcessingError as err:
                 aborted = f"processing: {err}"
+            live_stats = None
+            if run.live is not None:  # the last step's estimate goes into this episode's file
+                live_stats = run.live.finish_episode()
+                recorder.add_metadata(META_LIVE, live_stats.metadata(run.live.run.run_dir))
             # the stop handshake: every stream's last sequence number, from its device node over the bus;
             # the recorder writes until it has seen each (or counts the shortfall as lost)
             try:
@@ -609,11 +723,22 @@ def _run_session(
                 "expected_last": dict(stats.expected_last),
                 "tail_missing": dict(stats.tail_missing),
             }
+            if live_stats is not None:
+                entry["live_estimated_steps"] = live_stats.processed
+                entry["live_skipped_steps"] = live_stats.skipped
+                entry["live_failed_steps"] = live_stats.failed
             result.episodes.append(entry)
             say(
                 f"collect: episode {episode}: {stats.steps} steps -> {stats.path}"
                 + (f" (ABORTED: {aborted})" if aborted else "")
                 + (f" [flags: {', '.join(stats.flags)}]" if stats.flags else "")
+                + (
+                    f" [live: {live_stats.processed} estimated, {live_stats.skipped} skipped"
+                    + (f", {live_stats.failed} failed" if live_stats.failed else "")
+                    + "]"
+                    if live_stats is not None
+                    else ""
+                )
             )
             if unsafe:
                 raise RetractFailedError(

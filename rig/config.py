@@ -44,7 +44,7 @@ from rig.messages import quaternion_to_matrix, rpy_to_matrix
 
 CONFIG_SCHEMA_VERSION = 1
 #: Key segments of rig/<rig>/... that the bus uses itself (rig.bus.RESERVED_NAMES), plus the sim node's.
-_RESERVED_DEVICE_NAMES = ("alive", "commander", "sim")
+_RESERVED_DEVICE_NAMES = ("alive", "commander", "sim", "steps", "estimate")
 _NAME_RE = r"^[a-z][a-z0-9_-]{0,62}$"
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 

@@ -30,6 +30,15 @@ TOPIC_STEPS = "/steps"
 TOPIC_TF = "/tf"
 TOPIC_TF_STATIC = "/tf_static"
 TOPIC_NOMINAL = "/nominal"
+# live estimation (rig collect --live): derived channels of the episode, on the bus rig/<rig>/estimate/...
+TOPIC_ESTIMATE_MESH = "/estimate/mesh"
+TOPIC_ESTIMATE_PREDICTED_MESH = "/estimate/predicted_mesh"
+TOPIC_ESTIMATE_CONTACT_LINE = "/estimate/contact_line"
+TOPIC_ESTIMATE_PREDICTED_WRENCH = "/estimate/predicted_wrench"
+TOPIC_ESTIMATE_MEASURED_WRENCH = "/estimate/measured_wrench"
+TOPIC_ESTIMATE_STATUS = "/estimate/status"
+#: the episode metadata record of a live-estimated episode (rig collect --live)
+META_LIVE = "live"
 
 # --- metadata records ------------------------------------------------------------------------------------
 META_EPISODE = "episode"
@@ -121,6 +130,7 @@ __all__ = [
     "INTERRUPTED_RE",
     "META_EPISODE",
     "META_EPISODE_END",
+    "META_LIVE",
     "META_NORMALIZATION",
     "META_RECOVERY",
     "META_SESSION",
@@ -134,6 +144,12 @@ __all__ = [
     "SPLITS",
     "STATUS_ABORTED",
     "STATUS_COMPLETE",
+    "TOPIC_ESTIMATE_CONTACT_LINE",
+    "TOPIC_ESTIMATE_MEASURED_WRENCH",
+    "TOPIC_ESTIMATE_MESH",
+    "TOPIC_ESTIMATE_PREDICTED_MESH",
+    "TOPIC_ESTIMATE_PREDICTED_WRENCH",
+    "TOPIC_ESTIMATE_STATUS",
     "TOPIC_NOMINAL",
     "TOPIC_STEPS",
     "TOPIC_TF",

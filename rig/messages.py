@@ -33,7 +33,14 @@ CommandReply           the answer to any request: ok / refused / error / timeout
 StepRecord             the per-step record the trainer consumes
 SimTruth               sim only: ground-truth deformed surface, contact set, contact line, wrench
 TFMessage (tf2)        frame transforms for Foxglove and for re-registration
+Marker (visualization) live estimation: estimated/predicted surface (triangle list), contact line
+WrenchStamped (geom.)  live estimation: the predicted wrench (and the measured one it is compared with)
+EstimateStatus         live estimation: filter step latency, particle spread, skipped steps
 =====================  ====================================================================
+
+The live-estimation types (``rig collect --live``, ``rig estimate``) are standard ROS 2 types where one
+exists, so Foxglove's 3D panel draws them without any extension: ``visualization_msgs/msg/Marker`` is the
+ROS 2 Humble definition (the version without textures), which Foxglove decodes from the schema text.
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ from typing import Annotated
 
 import numpy as np
 
-from rig.cdr import boolean, decode, encode, f64, i32, message, schema_of, u8, u32, u64
+from rig.cdr import boolean, decode, encode, f32, f64, i32, message, schema_of, u8, u32, u64
 from rig.errors import MessageError
 
 __all__ = [
@@ -53,8 +60,12 @@ __all__ = [
     "ArmState",
     "BiasRequest",
     "ClaimRequest",
+    "ColorRGBA",
     "CommandReply",
+    "Duration",
+    "EstimateStatus",
     "Header",
+    "Marker",
     "MountRequest",
     "MoveRequest",
     "OwnerRequest",
@@ -78,6 +89,7 @@ __all__ = [
     "Vector3",
     "Wrench",
     "WrenchSample",
+    "WrenchStamped",
     "decode",
     "encode",
     "schema_of",
@@ -596,6 +608,108 @@ class SimTruth:
     wrist_pose: Pose = field(default_factory=Pose)
 
 
+@message("builtin_interfaces/msg/Duration")
+@dataclass(slots=True)
+class Duration:
+    sec: i32 = 0
+    nanosec: u32 = 0
+
+
+@message("std_msgs/msg/ColorRGBA")
+@dataclass(slots=True)
+class ColorRGBA:
+    r: f32 = 0.0
+    g: f32 = 0.0
+    b: f32 = 0.0
+    a: f32 = 1.0
+
+
+#: ``visualization_msgs/msg/Marker`` constants (types and actions), as in ROS 2.
+MARKER_CONSTANTS: dict[str, tuple[str, int]] = {
+    "ARROW": ("int32", 0),
+    "CUBE": ("int32", 1),
+    "SPHERE": ("int32", 2),
+    "CYLINDER": ("int32", 3),
+    "LINE_STRIP": ("int32", 4),
+    "LINE_LIST": ("int32", 5),
+    "CUBE_LIST": ("int32", 6),
+    "SPHERE_LIST": ("int32", 7),
+    "POINTS": ("int32", 8),
+    "TEXT_VIEW_FACING": ("int32", 9),
+    "MESH_RESOURCE": ("int32", 10),
+    "TRIANGLE_LIST": ("int32", 11),
+    "ADD": ("int32", 0),
+    "MODIFY": ("int32", 0),
+    "DELETE": ("int32", 2),
+    "DELETEALL": ("int32", 3),
+}
+
+
+@message("visualization_msgs/msg/Marker", constants=MARKER_CONSTANTS)
+@dataclass(slots=True)
+class Marker:
+    """A shape for a 3D view (ROS 2 Humble's definition). Live estimation uses ``TRIANGLE_LIST`` (every three
+    ``points`` one triangle, in ``header.frame_id`` after ``pose``) for surfaces and ``LINE_LIST`` for the
+    contact line; ``action`` ``DELETE`` clears the marker with the same ``ns``/``id`` (no contact line)."""
+
+    header: Header = field(default_factory=Header)
+    ns: str = ""
+    id: i32 = 0
+    type: i32 = 0
+    action: i32 = 0
+    pose: Pose = field(default_factory=Pose)
+    scale: Vector3 = field(default_factory=lambda: Vector3(1.0, 1.0, 1.0))
+    color: ColorRGBA = field(default_factory=ColorRGBA)
+    lifetime: Duration = field(default_factory=Duration)
+    frame_locked: boolean = False
+    points: list[Point] = field(default_factory=list)
+    colors: list[ColorRGBA] = field(default_factory=list)
+    text: str = ""
+    mesh_resource: str = ""
+    mesh_use_embedded_materials: boolean = False
+
+    def vertices(self) -> np.ndarray:
+        """``points`` as an ``(N, 3)`` array."""
+        return np.array([[p.x, p.y, p.z] for p in self.points], dtype=float).reshape(-1, 3)
+
+
+@message("geometry_msgs/msg/WrenchStamped")
+@dataclass(slots=True)
+class WrenchStamped:
+    header: Header = field(default_factory=Header)
+    wrench: Wrench = field(default_factory=Wrench)
+
+
+@message("rig_msgs/msg/EstimateStatus", version=1)
+@dataclass(slots=True)
+class EstimateStatus:
+    """One live filter step (``rig collect --live``, ``rig estimate``): what it took and how sure it is.
+
+    ``header.stamp`` is the estimated step's scan time; ``latency_s`` the wall time from the step's arrival
+    at the estimator to its messages being out (queue wait + prediction + estimation + meshing);
+    ``filter_s`` the filter's own time (predict + estimate); ``spread`` the particles' spread, the RMS over
+    the contact-latent dimensions of the refined particles' standard deviation (``contact_std`` per
+    dimension); ``effective_particles`` ``1 / sum(w^2)`` of the weights; ``min_loss`` the best particle's
+    L_geo; ``skipped_steps`` the steps of this episode the estimator dropped so far (it lags at most one
+    step); ``predicted`` whether this step's prediction (from the step before) was made; ``contact`` whether
+    a contact line was found on the table plane.
+    """
+
+    header: Header = field(default_factory=Header)
+    episode: u32 = 0
+    step: u32 = 0
+    latency_s: f64 = 0.0
+    filter_s: f64 = 0.0
+    spread: f64 = 0.0
+    contact_std: Annotated[np.ndarray, "float64[]"] = field(default_factory=lambda: np.zeros(0))
+    effective_particles: f64 = 0.0
+    min_loss: f64 = 0.0
+    particles: u32 = 0
+    skipped_steps: u32 = 0
+    predicted: boolean = False
+    contact: boolean = False
+
+
 ALL_MESSAGES: tuple[type, ...] = (
     WrenchSample,
     ArmState,
@@ -609,6 +723,9 @@ ALL_MESSAGES: tuple[type, ...] = (
     StepRecord,
     SimTruth,
     TFMessage,
+    Marker,
+    WrenchStamped,
+    EstimateStatus,
 )
 
 

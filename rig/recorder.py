@@ -1106,7 +1106,7 @@ class Recorder:
             self._sub = subscribe(
                 session,
                 key_expr or keys.everything,
-                self._queue.put,
+                lambda raw: None if keys.is_derived(raw.key) else self._queue.put(raw),
                 on_refused=lambda key, reason, _ns: self._queue.put(_Refused(key, reason)),
             )
         except Exception:
@@ -1187,6 +1187,31 @@ class Recorder:
         pub = publish_time_ns if publish_time_ns is not None else _stamp_of(msg)
         flags = msg.flags if isinstance(msg, StepRecord) else ""
         self._queue.put(_Derived(topic, type(msg), payload, log, pub, sequence, flags))
+
+    def add_to_episode(
+        self,
+        episode: int,
+        topic: str,
+        msg: Any,
+        *,
+        log_time_ns: int | None = None,
+        publish_time_ns: int | None = None,
+        sequence: int | None = None,
+    ) -> bool:
+        """:meth:`add_message` from another thread (the live estimator's): the message goes into episode
+        ``episode`` only, and only while that episode is open; returns whether it was queued.
+
+        Holds the caller-side lock that :meth:`end_episode` holds until the file is closed, so a message
+        is either queued before the episode's close request (and written into that file) or refused
+        (``False``): it can never land in the next episode, nor race the close. ``end_episode`` blocks
+        this call until the file is closed; callers finish their work for an episode before ending it."""
+        with self._lock:
+            if self._closed or self._open_index != episode or not self._thread.is_alive():
+                return False
+            self.add_message(
+                topic, msg, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns, sequence=sequence
+            )
+            return True
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """A metadata record in the open episode (e.g. the protocol's normalization)."""

@@ -80,6 +80,25 @@ def samples() -> list:
             pose,
         ),
         m.TFMessage([m.TransformStamped(m.Header.now("base"), "camera", m.Transform.from_matrix(np.eye(4)))]),
+        m.Marker(
+            m.Header.now("base"),
+            "estimate",
+            1,
+            m.Marker.TRIANGLE_LIST,
+            m.Marker.ADD,
+            pose,
+            m.Vector3(1, 1, 1),
+            m.ColorRGBA(0.25, 0.5, 1.0, 0.75),
+            m.Duration(0, 0),
+            False,
+            [m.Point(0, 0, 0), m.Point(1, 0, 0), m.Point(0, 1, 0)],
+            [m.ColorRGBA(1, 0, 0, 1)],
+            "mesh",
+        ),
+        m.WrenchStamped(m.Header.now("ft_sensor"), m.Wrench.from_array(np.arange(6.0))),
+        m.EstimateStatus(
+            m.Header.now("base"), 2, 7, 0.4, 0.3, 0.01, np.array([0.01, 0.02]), 12.5, 0.03, 40, 1, True, True
+        ),
     ]
 
 
