@@ -472,25 +472,26 @@ def _live_run(
             f"--live estimates contact protocols (spatula_table, wok), not {protocol.name}: the filter needs "
             "the object's nominal scan"
         )
+    from virdo.live import LiveRun
+
     nominal = _resumed_nominal(resumed, object_id) if resumed is not None else None
     nominal = nominal or find_nominal(out, object_id)
+    action_range = getattr(protocol.params, "action_range", None)
+    run = LiveRun.load(  # the run itself first: its errors say most about a wrong RUN
+        live,
+        object_id,
+        normalization=load_normalization(nominal) if nominal is not None else None,
+        nominal_episode=nominal,
+        action_dim=len(action_range) if action_range is not None else None,
+        config=live_config,
+    )
     if nominal is None:
         raise ConfigError(
             f"--live {live}: no complete nominal scan of {object_id} in {out}/, so the steps' normalization "
             "is not known yet; collect into the recordings folder the run was trained from (--out), which "
             "holds the scan its training used"
         )
-    from virdo.live import LiveRun
-
-    action_range = getattr(protocol.params, "action_range", None)
-    return LiveRun.load(
-        live,
-        object_id,
-        normalization=load_normalization(nominal),
-        nominal_episode=nominal,
-        action_dim=len(action_range) if action_range is not None else None,
-        config=live_config,
-    )
+    return run
 
 
 def _description(protocol: str, object_id: str) -> str:
