@@ -283,9 +283,22 @@ def tool_session_config(cfg: RigConfig, host: str | None = None) -> dict[str, An
     return session_config(cfg, who)
 
 
-def open_tool_session(cfg: RigConfig, host: str | None = None) -> zenoh.Session:
-    """Open the session of a tool on rig host ``host`` (:func:`tool_session_config`)."""
-    return open_raw_session(tool_session_config(cfg, host))
+def open_tool_session(
+    cfg: RigConfig,
+    host: str | None = None,
+    *,
+    extra_listen: Iterable[str] = (),
+    extra_connect: Iterable[str] = (),
+) -> zenoh.Session:
+    """Open the session of a tool on rig host ``host`` (:func:`tool_session_config`).
+
+    ``extra_listen`` / ``extra_connect``: endpoints added to the computed ones, for two tools on one
+    machine that must reach each other (``rig estimate --listen E`` and ``rig collect --connect E``): Zenoh
+    peers do not route between two peers that are linked only through a third (the device host)."""
+    conf = tool_session_config(cfg, host)
+    conf["listen"]["endpoints"] = [*conf["listen"]["endpoints"], *extra_listen]
+    conf["connect"]["endpoints"] = [*conf["connect"]["endpoints"], *extra_connect]
+    return open_raw_session(conf)
 
 
 def open_raw_session(conf: dict[str, Any]) -> zenoh.Session:

@@ -176,6 +176,15 @@ def estimate_cmd(
     live_resolution: LiveResolution = 48,
     foxglove: FoxglovePort = None,
     foxglove_host: FoxgloveHost = "127.0.0.1",
+    listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--listen",
+            help="Also listen on this Zenoh endpoint (e.g. tcp/127.0.0.1:7460), for a rig collect on this "
+            "machine started with --connect to it (two tools on one machine do not reach each other "
+            "through the device host).",
+        ),
+    ] = None,
 ) -> None:
     """Estimate live the steps of a rig that another process drives (rig collect publishes them on
     rig/<rig>/steps); publish the estimates on rig/<rig>/estimate/... and, with --foxglove, to a live view.
@@ -200,6 +209,7 @@ def estimate_cmd(
         recordings=recordings,
         surface=surface,
         live_config=LiveConfig(particles=live_particles, epochs=live_epochs, resolution=live_resolution),
+        listen=listen,
         stop=stop,
         say=typer.echo,
     )
@@ -253,6 +263,13 @@ def collect_cmd(
     live_resolution: LiveResolution = 48,
     foxglove: FoxglovePort = None,
     foxglove_host: FoxgloveHost = "127.0.0.1",
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--connect",
+            help="Also dial this Zenoh endpoint, e.g. a `rig estimate --listen` on this machine.",
+        ),
+    ] = None,
 ) -> None:
     """Run a protocol on the rig and record it (one MCAP file per episode).
 
@@ -283,6 +300,7 @@ def collect_cmd(
         live_config=live_config,
         foxglove=foxglove,
         foxglove_host=foxglove_host,
+        connect=connect,
     )
     done = [e for e in result.episodes if not e["aborted"]]
     typer.echo(

@@ -312,6 +312,7 @@ def collect(
     live_config: Any = None,
     foxglove: int | None = None,
     foxglove_host: str = "127.0.0.1",
+    connect: list[str] | None = None,
 ) -> CollectResult:
     """Run ``protocol_name`` and record it. Raises a :class:`RigError` with a clear message on bad input.
 
@@ -325,7 +326,8 @@ def collect(
     (:mod:`virdo.live`; ``live_config`` a :class:`virdo.live.LiveConfig`), the estimates recorded as derived
     channels of the episode and published on ``rig/<rig>/estimate/...`` (:mod:`rig.estimate`). The run is
     checked against the collection (its objects, the nominal scan's normalization, the action size) before
-    anything moves. ``foxglove``: serve a Foxglove live view on that port (``foxglove_host``, 127.0.0.1)."""
+    anything moves. ``foxglove``: serve a Foxglove live view on that port (``foxglove_host``, 127.0.0.1).
+    ``connect``: more endpoints to dial (``--connect``), e.g. a ``rig estimate --listen`` on this machine."""
     from protocols.base import read_params_file
 
     cfg = load_config(rig)
@@ -347,7 +349,7 @@ def collect(
     n_episodes = protocol.params.episodes
     live_run = _live_run(live, live_config, protocol, object_id, out, session_dir if resume else None)
 
-    session = bus.open_tool_session(cfg, host)
+    session = bus.open_tool_session(cfg, host, extra_connect=connect or ())
     keys = bus.Keys(cfg.rig.name)
     live_parts: list[Any] = []  # closed in reverse order at the end
     try:

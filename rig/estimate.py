@@ -123,12 +123,15 @@ def estimate(
     surface: str = "table",
     live_config: Any | None = None,
     max_steps: int | None = None,
+    listen: list[str] | None = None,
     stop: threading.Event | None = None,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """``rig estimate``: estimate the steps another process publishes (module doc) until ``stop`` is set
     (SIGINT from the CLI) or ``max_steps`` steps were received. ``recordings``: a folder with the object's
-    nominal scan for Refine's correspondence term (without one that term is left out). Returns counts."""
+    nominal scan for Refine's correspondence term (without one that term is left out). ``listen``: more
+    endpoints to listen on, where a collect on this machine dials in (``rig collect --connect``: two tools
+    on one machine do not reach each other through the device host). Returns counts."""
     from rig.collect import find_nominal
     from rig.config import load_config
     from rig.liveview import LiveView
@@ -141,7 +144,7 @@ def estimate(
     config = live_config or LiveConfig()
     if not Path(run_dir).exists():
         raise RigError(f"rig estimate {run_dir}: no such run folder; give a folder that `rig train` wrote")
-    session = bus.open_tool_session(cfg, host)
+    session = bus.open_tool_session(cfg, host, extra_listen=listen or ())
     view = LiveView(foxglove, foxglove_host) if foxglove is not None else None
     if view is not None:
         say(f"estimate: Foxglove live view on {view.url} (Foxglove: Open connection -> Foxglove WebSocket)")

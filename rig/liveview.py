@@ -112,3 +112,91 @@ class LiveView:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: What the shipped layout shows (``docs/foxglove_layout.json``): live and in a replay of an episode file.
+LAYOUT_FILE = "docs/foxglove_layout.json"
+
+
+def foxglove_layout() -> str:
+    """The Foxglove layout shipped as ``docs/foxglove_layout.json`` (JSON text), built with the SDK's layout
+    types (``foxglove.layouts``) so that it is a layout the app reads: a 3D panel in the ``base`` frame with
+    the clouds (the step's segmented cloud live, the scanner's cloud in a replay), the estimated (blue) and
+    predicted (orange) surfaces, the contact line and the frames; plots of the measured against the
+    predicted force and torque; a plot of the filter's latency and particle spread. ``tests/test_live.py``
+    checks that the file is this text."""
+    import foxglove.layouts as fl
+
+    from rig.contract import (
+        TOPIC_ESTIMATE_CONTACT_LINE,
+        TOPIC_ESTIMATE_MEASURED_WRENCH,
+        TOPIC_ESTIMATE_MESH,
+        TOPIC_ESTIMATE_PREDICTED_MESH,
+        TOPIC_ESTIMATE_PREDICTED_WRENCH,
+        TOPIC_ESTIMATE_STATUS,
+    )
+
+    cloud = {"point_size": 3.0, "color_mode": "flat", "flat_color": "#c0c0c0ff", "decay_time": 0.0}
+    scene = fl.ThreeDeePanel(
+        title="Scene (base frame)",
+        config=fl.ThreeDeeConfig(
+            follow_tf="base",
+            follow_mode="follow-pose",
+            layers={"grid": fl.BaseRendererGridLayerSettings(frame_id="base", size=1.0, divisions=20)},
+            topics={
+                "/live/cloud": fl.BaseRendererPointCloudTopicSettings(visible=True, **cloud),
+                "/scanner/cloud": fl.BaseRendererPointCloudTopicSettings(visible=True, **cloud),
+                TOPIC_ESTIMATE_MESH: fl.BaseRendererRosMarkerTopicSettings(visible=True),
+                TOPIC_ESTIMATE_PREDICTED_MESH: fl.BaseRendererRosMarkerTopicSettings(visible=True),
+                TOPIC_ESTIMATE_CONTACT_LINE: fl.BaseRendererRosMarkerTopicSettings(visible=True),
+            },
+        ),
+    )
+
+    def wrench_plot(part: str, unit: str) -> fl.PlotPanel:
+        paths = []
+        for axis in "xyz":
+            for topic, label in (
+                (TOPIC_ESTIMATE_MEASURED_WRENCH, "measured"),
+                (TOPIC_ESTIMATE_PREDICTED_WRENCH, "predicted"),
+            ):
+                paths.append(
+                    fl.PlotSeries(
+                        value=f"{topic}.wrench.{part}.{axis}", label=f"{part[0].upper()}{axis} {label}"
+                    )
+                )
+        return fl.PlotPanel(
+            title=f"{part} ({unit}): measured vs predicted",
+            config=fl.PlotConfig(paths=paths, show_legend=True, x_axis_val="timestamp"),
+        )
+
+    status = fl.PlotPanel(
+        title="filter: latency (s), particle spread",
+        config=fl.PlotConfig(
+            paths=[
+                fl.PlotSeries(value=f"{TOPIC_ESTIMATE_STATUS}.latency_s", label="latency s"),
+                fl.PlotSeries(value=f"{TOPIC_ESTIMATE_STATUS}.filter_s", label="filter s"),
+                fl.PlotSeries(value=f"{TOPIC_ESTIMATE_STATUS}.spread", label="spread"),
+                fl.PlotSeries(value=f"{TOPIC_ESTIMATE_STATUS}.skipped_steps", label="skipped steps"),
+            ],
+            show_legend=True,
+            x_axis_val="timestamp",
+        ),
+    )
+    plots = fl.SplitContainer(
+        direction="column",
+        items=[
+            fl.SplitItem(content=wrench_plot("force", "N")),
+            fl.SplitItem(content=wrench_plot("torque", "N*m")),
+            fl.SplitItem(content=status),
+        ],
+    )
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=plots)],
+        )
+    )
+    import json
+
+    return json.dumps(json.loads(layout.to_json()), indent=2) + "\n"

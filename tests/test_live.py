@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import struct
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -215,29 +215,43 @@ def test_a_bad_run_folder_is_refused_before_anything_starts(tmp_path: Path) -> N
 
 # --- on the simulated rig -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def sim_run(tmp_path_factory) -> tuple[Path, Path, Path]:
-    """``(rig config, recordings, run)``: a short nominal scan (4 views) and 1 episode of spatula_1 on the
-    sim rig, and a run trained on them in seconds (tiny preset; enough for a surface to mesh)."""
-    from drivers.host import DeviceHost
-    from rig.collect import collect
+def sim_rig(tmp_path_factory) -> Iterator[Path]:
+    """The sim rig's devices in a ``rig up`` child process for the module (as ``rig collect`` starts them),
+    on a free port; yields its config file. Every collect of the module uses them."""
+    from rig.collect import reach_devices
     from rig.config import load_config
     from tests.test_collect import sim_config
+
+    cfg = sim_config(tmp_path_factory.mktemp("sim"))
+    rig_cfg = load_config(cfg)
+    session = bus.open_tool_session(rig_cfg)
+    try:
+        with reach_devices(rig_cfg, session, 0, say=lambda *_a: None):
+            yield cfg
+    finally:
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def sim_run(sim_rig: Path, tmp_path_factory) -> tuple[Path, Path, Path]:
+    """``(rig config, recordings, run)``: a short nominal scan (4 views) and 1 episode of spatula_1 on the
+    sim rig, and a run trained on them in seconds (tiny preset; enough for a surface to mesh)."""
+    from rig.collect import collect
     from virdo.dataset import build_training_data, write_split
     from virdo.train import TrainConfig, train
 
     tmp = tmp_path_factory.mktemp("live")
-    cfg = sim_config(tmp)
+    cfg = sim_rig
     out = tmp / "rec"
     views = tmp / "views.yaml"
     views.write_text(
         yaml.safe_dump({"view_yaws": [0.0, 3.142], "view_tilts": [0.9], "view_rolls": [0.0, 3.142]})
     )
     quiet = {"progress": False, "say": lambda *_a: None}
-    with DeviceHost(load_config(cfg), seed=0):
-        assert not collect(
-            "nominal_scan", rig=cfg, object_id="spatula_1", out=out, params=views, **quiet
-        ).aborted
-        assert not collect("spatula_table", rig=cfg, episodes=1, steps=3, seed=1, out=out, **quiet).aborted
+    scan = collect("nominal_scan", rig=cfg, object_id="spatula_1", out=out, params=views, **quiet)
+    assert not scan.aborted, scan.episodes
+    table = collect("spatula_table", rig=cfg, episodes=1, steps=3, seed=1, out=out, **quiet)
+    assert not table.aborted, table.episodes
     data, norms = build_training_data(out, say=lambda _m: None)
     run = tmp / "run"
     write_split(run, data, out)
@@ -262,9 +276,7 @@ def test_live_collect_records_every_step_and_serves_foxglove(sim_run, tmp_path: 
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from drivers.host import DeviceHost
     from rig.collect import collect
-    from rig.config import load_config
     from virdo.live import LiveConfig
 
     cfg, out, run = sim_run
@@ -277,20 +289,19 @@ def test_live_collect_records_every_step_and_serves_foxglove(sim_run, tmp_path: 
             threads.append(client.start())
 
     steps = 4
-    with DeviceHost(load_config(cfg), seed=0):
-        res = collect(
-            "spatula_table",
-            rig=cfg,
-            episodes=1,
-            steps=steps,
-            seed=3,
-            out=out,
-            progress=False,
-            say=say,
-            live=run,
-            live_config=LiveConfig(**FAST_LIVE),
-            foxglove=port,
-        )
+    res = collect(
+        "spatula_table",
+        rig=cfg,
+        episodes=1,
+        steps=steps,
+        seed=3,
+        out=out,
+        progress=False,
+        say=say,
+        live=run,
+        live_config=LiveConfig(**FAST_LIVE),
+        foxglove=port,
+    )
     client.stop.set()
     for t in threads:
         t.join(10)
@@ -347,7 +358,6 @@ def test_live_collect_records_every_step_and_serves_foxglove(sim_run, tmp_path: 
 def test_rig_estimate_follows_a_collect_of_another_caller(sim_run) -> None:
     """``rig estimate RUN`` subscribes to the steps a collect publishes and publishes its estimates on the
     bus; the collecting side sees them on rig/<rig>/estimate/status."""
-    from drivers.host import DeviceHost
     from rig.collect import collect
     from rig.config import load_config
     from rig.estimate import estimate
@@ -357,6 +367,8 @@ def test_rig_estimate_follows_a_collect_of_another_caller(sim_run) -> None:
     rig_cfg = load_config(cfg)
     keys = bus.Keys(rig_cfg.rig.name)
     steps = 3
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # the two tools on one machine: collect dials rig estimate
+    stop = threading.Event()
     result: dict = {}
     ready = threading.Event()
     failures: list[BaseException] = []
@@ -374,6 +386,8 @@ def test_rig_estimate_follows_a_collect_of_another_caller(sim_run) -> None:
                     recordings=out,
                     live_config=LiveConfig(**FAST_LIVE),
                     max_steps=steps,
+                    listen=[endpoint],
+                    stop=stop,
                     say=say,
                 )
             )
@@ -381,34 +395,40 @@ def test_rig_estimate_follows_a_collect_of_another_caller(sim_run) -> None:
             failures.append(err)
             ready.set()
 
-    with DeviceHost(rig_cfg, seed=0) as dh:
-        watcher_session = bus.open_session(rig_cfg, None, connect=list(rig_cfg.hosts["local"].listen))
-        statuses: list[m.EstimateStatus] = []
-        sub = bus.subscribe(
-            watcher_session,
-            keys.estimate("status"),
-            lambda raw: statuses.append(raw.decode(m.EstimateStatus)),
-        )
-        thread = threading.Thread(target=run_estimate, daemon=True)
-        thread.start()
-        assert ready.wait(60) and not failures, failures
-        res = collect(
-            "spatula_table",
-            rig=cfg,
-            episodes=1,
-            steps=steps,
-            seed=5,
-            out=out,
-            progress=False,
-            say=lambda *_a: None,
-        )
-        thread.join(180)
-        sub.undeclare()
-        watcher_session.close()
-        assert dh is not None
+    statuses: list[m.EstimateStatus] = []
+    arrived = threading.Condition()
+
+    def on_status(raw: bus.RawMessage) -> None:
+        with arrived:
+            statuses.append(raw.decode(m.EstimateStatus))
+            arrived.notify_all()
+
+    thread = threading.Thread(target=run_estimate, daemon=True)
+    thread.start()
+    assert ready.wait(60) and not failures, failures
+    watcher_session = bus.open_session(rig_cfg, None, connect=[endpoint])  # what any dialing tool sees
+    sub = bus.subscribe(watcher_session, keys.estimate("status"), on_status)
+    res = collect(
+        "spatula_table",
+        rig=cfg,
+        episodes=1,
+        steps=steps,
+        seed=5,
+        out=out,
+        progress=False,
+        say=lambda *_a: None,
+        connect=[endpoint],
+    )
+    thread.join(120)
+    stop.set()  # never leave it running, whatever happened
+    thread.join(30)
     assert not failures, failures
-    assert not res.aborted
     assert result["steps"] == steps and result["episodes"] == 1
+    with arrived:  # the last status may still be on its way
+        arrived.wait_for(lambda: len(statuses) + result["skipped"] >= steps, timeout=10)
+    sub.undeclare()
+    watcher_session.close()
+    assert not res.aborted
     assert len(statuses) + result["skipped"] == steps and statuses, (len(statuses), result)
     assert all(s.episode == 0 for s in statuses)
 
@@ -416,7 +436,7 @@ def test_rig_estimate_follows_a_collect_of_another_caller(sim_run) -> None:
 @pytest.mark.slow
 def test_a_run_of_other_objects_is_refused_before_anything_moves(sim_run, tmp_path: Path) -> None:
     """A run trained on spatula_1 cannot estimate spatula_2 (nor another rig's objects): the error names the
-    run's objects, before any device is reached (no rig is running here) and before any file is made."""
+    run's objects, before collect reaches any device or makes any file."""
     from rig.collect import collect
     from virdo.live import LiveError
 
