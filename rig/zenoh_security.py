@@ -197,7 +197,8 @@ def acl_fragment(
         queryables, its declarations);
       - allowed *from* them (ingress): ``put``, ``delete``, ``declare_queryable`` and ``liveliness_token``:
         on every key when ``host_devices`` is None, otherwise only on ``rig/<rig>/<device>/**`` and
-        ``rig/<rig>/alive/<device>`` for the devices that ``host_devices`` assigns to that host; ``query``
+        ``rig/<rig>/alive/<device>`` for the devices that ``host_devices`` assigns to that host, plus
+        ``put``/``delete`` on the live estimates ``rig/<rig>/estimate/**`` (``rig estimate``); ``query``
         only on ``open_queries``: a query from them on any other key expression is dropped on arrival;
       - denied (a deny beats any allow) *from* them on ``rig/<rig>/<device>/**`` for every device in
         ``protected_devices``: ``put``, ``delete``, ``query``, ``reply``, ``declare_queryable``, and the
@@ -254,6 +255,7 @@ def acl_fragment(
             f"open_queries must be a list of key expressions, not one string ({open_queries!r})"
         )
     protected = [f"rig/{rig_name}/{dev}/**" for dev in devices]
+    estimates = [f"rig/{rig_name}/estimate/**"]  # rig.bus.Keys.all_estimates
     tokens = [f"rig/{rig_name}/alive/{dev}" for dev in devices]
     queries: list[str] = []
     for key in open_queries:
@@ -296,6 +298,8 @@ def acl_fragment(
         ]
         if own is None:
             common.append(rule("hosts-publish", "allow", ["ingress"], _OWNED_MESSAGES, ["**"]))
+        else:  # live estimates (rig estimate on a workstation) are advisory: any host of the rig may publish
+            common.append(rule("hosts-estimates", "allow", ["ingress"], ["put", "delete"], estimates))
         if queries:
             common.append(rule("hosts-open-queries", "allow", ["ingress"], ["query"], queries))
         rules += common

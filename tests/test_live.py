@@ -134,6 +134,29 @@ def test_the_live_view_serves_rig_messages_to_a_foxglove_client() -> None:
     assert decode(m.Marker, client.payloads[TOPIC_ESTIMATE_CONTACT_LINE][0]).type == m.Marker.LINE_LIST
 
 
+def test_the_shipped_layout_is_the_generated_one() -> None:
+    """docs/foxglove_layout.json is what rig.liveview.foxglove_layout() builds with the SDK's layout types
+    (regenerate: python -c "from rig.liveview import foxglove_layout; print(foxglove_layout(), end='')"
+    > docs/foxglove_layout.json), and it shows the topics the live view and the recorder write."""
+    from rig.liveview import LAYOUT_FILE, foxglove_layout
+
+    text = (Path(__file__).parents[1] / LAYOUT_FILE).read_text()
+    assert text == foxglove_layout()
+    for topic in (
+        "/live/cloud",
+        TOPIC_ESTIMATE_MESH,
+        TOPIC_ESTIMATE_CONTACT_LINE,
+        TOPIC_ESTIMATE_PREDICTED_MESH,
+    ):
+        assert f'"{topic}"' in text
+    for path in (
+        f"{TOPIC_ESTIMATE_MEASURED_WRENCH}.wrench.force.z",
+        f"{TOPIC_ESTIMATE_PREDICTED_WRENCH}.wrench.force.z",
+    ):
+        assert f'"{path}"' in text
+    assert json.loads(text)["content"]["items"][0]["content"]["panelType"] == "ThreeDee"
+
+
 def test_a_taken_port_is_a_clear_error() -> None:
     from rig.liveview import LiveViewError
 

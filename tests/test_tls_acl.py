@@ -299,6 +299,8 @@ def test_acl_fragment_shape_and_zenoh_accepts_it() -> None:
         "rig/lab/alive/scanner",
     ]
     assert "rig-lab-hosts-publish" not in rules  # with host_devices, publishing is per host
+    assert rules["rig-lab-hosts-estimates"]["key_exprs"] == ["rig/lab/estimate/**"]  # rig estimate
+    assert rules["rig-lab-hosts-estimates"]["messages"] == ["put", "delete"]
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert subjects == {
         "rig-lab-command-hosts": ["arm-host", "ws"],
