@@ -396,6 +396,9 @@ class LiveEstimator:
 
     ``sinks`` get every message (``sink(episode, topic, msg, stamp_ns)``) on the estimator's thread; an
     exception in a sink is counted and reported, never raised into the protocol. ``say`` reports problems.
+    ``torch_threads``: PyTorch's intra-op threads while the estimator runs (1 by default, so the protocol,
+    the recorder and the devices keep the other cores; PyTorch's setting is process-wide, restored by
+    :meth:`close`); ``None`` leaves it alone.
     """
 
     def __init__(
@@ -420,6 +423,7 @@ class LiveEstimator:
         self._filter: LiveFilter | None = None
         self._reset = True
         self._stop = False
+        self._threads_before = torch.get_num_threads()  # process-wide: restored by close()
         self._thread = threading.Thread(target=self._run, name="live-estimator", daemon=True)
         self._thread.start()
 
@@ -475,6 +479,8 @@ class LiveEstimator:
             self._stop = True
             self._cond.notify_all()
         self._thread.join(60)
+        if self._torch_threads is not None:
+            torch.set_num_threads(self._threads_before)
 
     def __enter__(self) -> LiveEstimator:
         return self
