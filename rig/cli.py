@@ -189,8 +189,9 @@ def estimate_cmd(
     """Estimate live the steps of a rig that another process drives (rig collect publishes them on
     rig/<rig>/steps); publish the estimates on rig/<rig>/estimate/... and, with --foxglove, to a live view.
 
-    Example: ``rig collect --protocol spatula_table`` in one terminal, ``rig estimate RUN --foxglove 8765``
-    in another. Ctrl-C stops.
+    Example, on one machine: ``rig estimate RUN --listen tcp/127.0.0.1:7460 --foxglove 8765`` in one
+    terminal, ``rig collect --protocol spatula_table --connect tcp/127.0.0.1:7460`` in another. On a lab
+    network run it with ``--host`` of a host of its own (the collecting host dials it). Ctrl-C stops.
     """
     import signal
     import threading
