@@ -361,7 +361,19 @@ def test_live_collect_records_every_step_and_serves_foxglove(sim_run, tmp_path: 
     assert len(recorded.get(TOPIC_ESTIMATE_PREDICTED_WRENCH, [])) == predicted
     assert len(recorded.get(TOPIC_ESTIMATE_PREDICTED_MESH, [])) == predicted
     # the bus copies of the steps and estimates are not recorded again: /steps stays the derived one
-    assert len([s for _r, s in ep.decoded([TOPIC_STEPS])]) == steps
+    records = {s.step: s for _r, s in ep.decoded([TOPIC_STEPS])}
+    assert len(records) == steps
+    # the surfaces are in base: around the wrist of their step, reaching down to the table it presses
+    for st, mk in zip(status, recorded[TOPIC_ESTIMATE_MESH], strict=True):
+        if mk.action == m.Marker.ADD:
+            v = mk.vertices()
+            wrist = records[st.step].wrist_pose.position.to_array()
+            assert np.linalg.norm(v.mean(axis=0) - wrist) < 0.3 and v[:, 2].min() < wrist[2]
+    for line in recorded[TOPIC_ESTIMATE_CONTACT_LINE]:
+        if line.action == m.Marker.ADD:
+            assert line.vertices().shape == (2, 3) and np.abs(line.vertices()[:, 2]).max() < 0.01
+    tf = [t for _r, msg in ep.decoded(["/tf"]) for t in msg.transforms]
+    assert len(tf) == steps and all((t.header.frame_id, t.child_frame_id) == ("base", "wrist") for t in tf)
 
     # Foxglove's own reader decodes every derived channel from the schema in the file
     with open(path, "rb") as f:
