@@ -73,6 +73,12 @@ RESERVED_NAMES = ("alive", "commander")
 _LOOPBACK_EPHEMERAL = "tcp/127.0.0.1:0"
 
 
+#: Key chunks under ``rig/<rig>/`` that carry derived data, not device streams (no device may be named so;
+#: rig/config.py refuses it): the steps of the collecting process and the live estimates.
+DERIVED_STEPS = "steps"
+DERIVED_ESTIMATE = "estimate"
+
+
 class Keys:
     """Key expressions of one rig."""
 
@@ -104,6 +110,25 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    @property
+    def steps(self) -> str:
+        """The collecting process's ``StepRecord`` of every step (``rig collect``), for ``rig estimate``."""
+        return f"{self.prefix}/{DERIVED_STEPS}"
+
+    def estimate(self, name: str) -> str:
+        """A live estimate stream (``rig collect --live``, ``rig estimate``): ``rig/<rig>/estimate/<n>``."""
+        return f"{self.prefix}/{DERIVED_ESTIMATE}/{name}"
+
+    @property
+    def all_estimates(self) -> str:
+        return f"{self.prefix}/{DERIVED_ESTIMATE}/**"
+
+    def is_derived(self, key: str) -> bool:
+        """Whether ``key`` carries what a process derived from the recording (steps, estimates), not a
+        device's stream: the recorder writes those itself as derived channels and does not copy them."""
+        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
+        return rest == DERIVED_STEPS or rest.startswith(DERIVED_ESTIMATE + "/")
 
     def device_of_alive(self, key: str) -> str:
         return key.rsplit("/", 1)[-1]
@@ -258,9 +283,22 @@ def tool_session_config(cfg: RigConfig, host: str | None = None) -> dict[str, An
     return session_config(cfg, who)
 
 
-def open_tool_session(cfg: RigConfig, host: str | None = None) -> zenoh.Session:
-    """Open the session of a tool on rig host ``host`` (:func:`tool_session_config`)."""
-    return open_raw_session(tool_session_config(cfg, host))
+def open_tool_session(
+    cfg: RigConfig,
+    host: str | None = None,
+    *,
+    extra_listen: Iterable[str] = (),
+    extra_connect: Iterable[str] = (),
+) -> zenoh.Session:
+    """Open the session of a tool on rig host ``host`` (:func:`tool_session_config`).
+
+    ``extra_listen`` / ``extra_connect``: endpoints added to the computed ones, for two tools on one
+    machine that must reach each other (``rig estimate --listen E`` and ``rig collect --connect E``): Zenoh
+    peers do not route between two peers that are linked only through a third (the device host)."""
+    conf = tool_session_config(cfg, host)
+    conf["listen"]["endpoints"] = [*conf["listen"]["endpoints"], *extra_listen]
+    conf["connect"]["endpoints"] = [*conf["connect"]["endpoints"], *extra_connect]
+    return open_raw_session(conf)
 
 
 def open_raw_session(conf: dict[str, Any]) -> zenoh.Session:
