@@ -447,7 +447,9 @@ def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
 
     def cd(sdf: Any, gt: np.ndarray) -> float:
         try:
-            pts = surface_points(sdf, 5600, args.resolution, rng=np.random.default_rng(0), device=device)
+            pts = surface_points(
+                sdf, 5600, args.recorded_resolution, rng=np.random.default_rng(0), device=device
+            )
         except MeshError:
             return float("nan")
         ab, ba = chamfer_terms_x1e3(pts, gt)
@@ -456,7 +458,7 @@ def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
     print(
         f"Chamfer x1e3 on recorded test trajectories ({run.name} on {recordings.name}: {len(trajs)} "
         f"trajectories, {sum(len(t.steps) for t in trajs)} steps, {ecfg.occlusion:.0%} occlusion, marching "
-        f"cubes {args.resolution}^3):"
+        f"cubes {args.recorded_resolution}^3):"
     )
     rigid = [
         cd(
@@ -513,6 +515,12 @@ def main() -> None:
         help="also the Chamfer check on recorded test trajectories with a trained run (rig train's folder)",
     )
     ap.add_argument("--max-trajectories", type=int, default=1, help="per object, for --recorded (default 1)")
+    ap.add_argument(
+        "--recorded-resolution",
+        type=int,
+        default=128,
+        help="marching-cubes grid for --recorded (default 128; a thin blade needs >= 128, rig eval uses 256)",
+    )
     args = ap.parse_args()
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():

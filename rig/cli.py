@@ -143,6 +143,15 @@ LiveEpochs = Annotated[
 LiveResolution = Annotated[
     int, typer.Option("--live-resolution", help="Live estimation: marching-cubes samples per axis.")
 ]
+LiveExact = Annotated[
+    bool,
+    typer.Option(
+        "--live-exact",
+        help="Live estimation: the exact Refine of rig eval (O from the network, every particle e epochs) "
+        "instead of the fast one (O from a grid, 2 epochs for particles refined at the step before); "
+        "~2x slower per step (bench/filter.py)",
+    ),
+]
 FoxglovePort = Annotated[
     int | None,
     typer.Option(
@@ -174,6 +183,7 @@ def estimate_cmd(
     live_particles: LiveParticles = 40,
     live_epochs: LiveEpochs = 10,
     live_resolution: LiveResolution = 48,
+    live_exact: LiveExact = False,
     foxglove: FoxglovePort = None,
     foxglove_host: FoxgloveHost = "127.0.0.1",
     listen: Annotated[
@@ -198,7 +208,9 @@ def estimate_cmd(
 
     from rig.estimate import estimate
     from virdo.live import LiveConfig
+    from virdo.refine import keep_freed_memory
 
+    keep_freed_memory()  # this process runs Refine for as long as it follows the rig (virdo.refine)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     counts = estimate(
@@ -209,7 +221,9 @@ def estimate_cmd(
         foxglove_host=foxglove_host,
         recordings=recordings,
         surface=surface,
-        live_config=LiveConfig(particles=live_particles, epochs=live_epochs, resolution=live_resolution),
+        live_config=LiveConfig(
+            particles=live_particles, epochs=live_epochs, resolution=live_resolution, fast=not live_exact
+        ),
         listen=listen,
         stop=stop,
         say=typer.echo,
@@ -262,6 +276,7 @@ def collect_cmd(
     live_particles: LiveParticles = 40,
     live_epochs: LiveEpochs = 10,
     live_resolution: LiveResolution = 48,
+    live_exact: LiveExact = False,
     foxglove: FoxglovePort = None,
     foxglove_host: FoxgloveHost = "127.0.0.1",
     connect: Annotated[
@@ -284,7 +299,11 @@ def collect_cmd(
     if live is not None:
         from virdo.live import LiveConfig
 
-        live_config = LiveConfig(particles=live_particles, epochs=live_epochs, resolution=live_resolution)
+        # no virdo.refine.keep_freed_memory() here: it is process-wide (one malloc arena for all threads)
+        # and this process also records, so the allocator stays as it is; rig estimate makes it
+        live_config = LiveConfig(
+            particles=live_particles, epochs=live_epochs, resolution=live_resolution, fast=not live_exact
+        )
     result = collect(
         protocol,
         rig=rig,

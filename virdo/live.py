@@ -56,7 +56,7 @@ from rig.errors import RigError
 from rig.processing import Normalization
 from virdo.dataset import load_nominal, record_pose, step_from_record
 from virdo.evaluate import EvalConfig, latent_std
-from virdo.filter import FilterConfig, ParticleFilter
+from virdo.filter import FilterConfig, ParticleFilter, RefineConfig
 from virdo.mesh import MeshError, reconstruct
 from virdo.metrics import contact_cluster_from_sdf, contact_line, normalized_to_base
 
@@ -87,7 +87,10 @@ class LiveConfig:
     """How the live filter runs. ``particles``/``epochs``/``refine_points``: the filter (the paper's 40 and 10
     by default, as ``rig eval``; fewer for a slow machine); ``resolution``: marching-cubes samples per axis
     of the [-1, 1]^3 box (the mesh only; the filter never meshes); ``contact_*``/``table_height``: the
-    contact line as ``rig eval`` finds it (metres); ``max_cloud_points``: the step's cloud subsample."""
+    contact line as ``rig eval`` finds it (metres); ``max_cloud_points``: the step's cloud subsample;
+    ``fast``: Refine as :meth:`virdo.refine.RefineConfig.fast` (O from a grid, fewer epochs for particles
+    the filter refined at the step before; the estimation Chamfer of the exact step within 2 %, measured
+    in ``bench/filter.py``), else exactly as ``rig eval``."""
 
     particles: int = 40
     epochs: int = 10
@@ -98,6 +101,7 @@ class LiveConfig:
     table_height: float = 0.0
     max_cloud_points: int = 4000
     seed: int = 0
+    fast: bool = True
 
     def filter_config(self, prior_std: float) -> FilterConfig:
         """The filter's settings with ``rig eval``'s reading of the paper (prior = the run's latent std)."""
@@ -113,7 +117,11 @@ class LiveConfig:
             raise LiveError(f"live estimation: {err}") from err
         if self.resolution < 8:
             raise LiveError(f"the live mesh resolution must be >= 8 samples per axis, got {self.resolution}")
-        return cfg.filter_config(prior_std)
+        fc = cfg.filter_config(prior_std)
+        if not self.fast:
+            return fc
+        fast = RefineConfig.fast()
+        return fc.with_overrides(refine={"object_grid": fast.object_grid, "warm_epochs": fast.warm_epochs})
 
 
 @dataclass

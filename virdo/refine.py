@@ -934,7 +934,9 @@ class RefineEngine:
                 t["hyper"] += t1 - t0
                 grads = [torch.empty_like(q) for q in wb] if train else []  # every chunk writes its rows
                 step = (cfg.chunk if cfg.chunk is not None else self._auto_chunk(x.shape[0])) or na
-                workers = self._workers(-(-na // step))
+                # at least one chunk per thread when there are particles enough (an epoch of the 10
+                # explorers alone: 2 x 5 on two threads, not 10 on one)
+                workers = self._workers(max(-(-na // step), na))
                 bounds = self._chunks(na, step, workers)
                 wbd = [q.detach() for q in wb]
                 near = (
