@@ -468,7 +468,7 @@ def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
         for tr in trajs
         for t in range(len(tr.steps))
     ]
-    print(f"  rigid body (nominal shape)               est {np.nanmean(rigid):7.3f}")
+    print(f"  rigid body (nominal shape)               est {np.nanmean(rigid):7.4f}")
     est_of: dict[str, float] = {}
     for label, rc in _chamfer_variants(args):
         fcfg = replace(base, refine=replace(rc, lr=base.refine.lr))
@@ -488,7 +488,7 @@ def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
                 est.append(cd(e.sdf, tr.truth[t].surface))
         est_of[label] = float(np.nanmean(est))
         print(
-            f"  filter, {label:32s}est {np.nanmean(est):7.3f} ({np.nanstd(est):.3f})  "
+            f"  filter, {label:32s}est {np.nanmean(est):7.4f} ({np.nanstd(est):.3f})  "
             f"{np.mean(secs):.3f} s/step, {np.mean(epochs):.2f} epochs per particle"
         )
     _fast_vs_exact(est_of, args)

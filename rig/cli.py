@@ -148,8 +148,8 @@ LiveExact = Annotated[
     typer.Option(
         "--live-exact",
         help="Live estimation: the exact Refine of rig eval (O from the network, every particle e epochs) "
-        "instead of the fast one (O from a grid, 2 epochs for particles refined at the step before); "
-        "~2x slower per step (bench/filter.py)",
+        "instead of the fast one (O from a grid, 1 epoch for particles refined at the step before); "
+        "~3.5x slower per step at the paper's sizes (bench/filter.py)",
     ),
 ]
 FoxglovePort = Annotated[

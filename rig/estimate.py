@@ -191,7 +191,8 @@ def estimate(
                         action_dim=len(rec.action_executed) or None,
                         config=config,
                     )
-                    estimator = LiveEstimator(run, [outputs], surface=surface, say=say)
+                    # a process of its own: the filter may use every core (rig collect --live keeps one)
+                    estimator = LiveEstimator(run, [outputs], surface=surface, say=say, torch_threads=None)
                     say(f"estimate: {rec.object_id} with the run {run_dir}")
                 if episode is None or rec.episode != episode[0] or rec.step <= episode[1]:
                     if episode is not None:

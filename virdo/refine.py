@@ -182,9 +182,10 @@ class RefineConfig:
     @classmethod
     def fast(cls, **overrides: Any) -> RefineConfig:
         """The settings that keep pace with a running rig (``rig collect --live``, ``rig estimate``): O from
-        a 256-cell grid and 2 epochs for warm particles (10 for cold ones); ``bench/filter.py`` measures
-        their time and Chamfer against the exact step."""
-        return cls(**{"object_grid": 256, "warm_epochs": 2, **overrides})
+        a 256-cell grid, and 1 epoch (the last) for warm particles, ``epochs`` for cold ones (the explorers,
+        and every particle at t = 0). ``bench/filter.py`` measures their time and their Chamfer against the
+        exact step's (synthetic paddles and recorded trajectories)."""
+        return cls(**{"object_grid": 256, "warm_epochs": 1, **overrides})
 
 
 # ------------------------------------------------------------------------------------------------------------

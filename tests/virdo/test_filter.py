@@ -607,7 +607,7 @@ def test_filter_marks_resampled_particles_warm_and_explorers_cold(trained: Virdo
     pf.predict(traj.steps[1].action, next_pose=traj.steps[1].pose)
     assert pf.warm is not None and pf.warm.tolist() == [False, False] + [True] * 6  # 25 % explorers first
     pf.estimate(traj.steps[1])
-    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 2  # the warm ones: the first epoch and the last
+    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 1  # the warm ones: the last epoch only
     pf.reset()
     assert pf.warm is None
 

@@ -103,7 +103,7 @@ def test_bad_grid_settings_are_refused_with_the_rule() -> None:
     with pytest.raises(FilterError, match="warm_epochs"):
         RefineConfig(warm_epochs=0)
     fast = RefineConfig.fast(epochs=6)
-    assert fast.object_grid == 256 and fast.warm_epochs == 2 and fast.epochs == 6
+    assert fast.object_grid == 256 and fast.warm_epochs == 1 and fast.epochs == 6
 
 
 def test_engines_of_one_object_share_its_grid_and_a_changed_model_gets_a_new_one() -> None:
