@@ -57,6 +57,7 @@ from rig.errors import (
     SafetyError,
 )
 from rig.estimate import wrist_transform
+from rig.recording import find_nominal, nominal_scans
 
 
 class Interrupted(RigError):
@@ -211,35 +212,6 @@ def command_rig(cfg: RigConfig, session, description: str) -> Iterator[str]:
 
 
 # --- nominal scans --------------------------------------------------------------------------------
-def nominal_scans(out_dir: Path, object_id: str) -> list[Path]:
-    """The complete nominal_scan episodes of ``object_id`` in the sessions of ``out_dir``, oldest first (by
-    the session's ``created`` time, then by episode index). Aborted, unfinished or unreadable scans are
-    never among them."""
-    from rig.contract import COMPLETE, episode_files
-    from rig.recording import episode_state
-
-    if not out_dir.is_dir():
-        return []
-    found = []
-    for meta in out_dir.glob("*/session.yaml"):
-        try:
-            info = yaml.safe_load(meta.read_text()) or {}
-        except yaml.YAMLError:
-            continue
-        if session_protocol(info) == "nominal_scan" and info.get("object") == object_id:
-            for index, ep in episode_files(meta.parent).items():
-                if episode_state(ep) == COMPLETE:
-                    found.append((str(info.get("created", "")), str(meta.parent), index, ep))
-    return [ep for *_key, ep in sorted(found)]
-
-
-def find_nominal(out_dir: Path, object_id: str) -> Path | None:
-    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir`` (:func:`nominal_scans`):
-    an aborted newer scan never hides an older complete one."""
-    scans = nominal_scans(out_dir, object_id)
-    return scans[-1] if scans else None
-
-
 def nominal_reference(nominal_episode: Path, out_dir: Path) -> dict[str, str]:
     """What a contact session records about the nominal scan that normalizes it: ``{"sha256": ..., "episode":
     ...}`` (:func:`rig.recording.nominal_sha256`; the path relative to ``out_dir`` where it is inside)."""

@@ -132,10 +132,10 @@ def estimate(
     nominal scan for Refine's correspondence term (without one that term is left out). ``listen``: more
     endpoints to listen on, where a collect on this machine dials in (``rig collect --connect``: two tools
     on one machine do not reach each other through the device host). Returns counts."""
-    from rig.collect import find_nominal
     from rig.config import load_config
     from rig.liveview import LiveView
     from rig.processing import Normalization
+    from rig.recording import find_nominal
     from virdo.live import LiveConfig, LiveEstimator, LiveRun
 
     cfg = load_config(rig)

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import yaml
 from mcap.exceptions import EndOfFile
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
@@ -1071,14 +1072,49 @@ __all__ = [
     "SessionInfo",
     "episode_info",
     "episode_state",
+    "find_nominal",
     "format_info",
     "info",
     "interrupted_name",
     "iter_steps",
     "next_episode_index",
+    "nominal_scans",
     "nominal_sha256",
     "read_episode",
     "recover",
     "recovered_path",
     "resume_plan",
 ]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Nominal scans in a recordings folder (rig collect and rig estimate find them)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def nominal_scans(out_dir: Path, object_id: str) -> list[Path]:
+    """The complete nominal_scan episodes of ``object_id`` in the sessions of ``out_dir``, oldest first (by
+    the session's ``created`` time, then by episode index). Aborted, unfinished or unreadable scans are
+    never among them."""
+    from rig.contract import COMPLETE, episode_files, session_protocol
+
+    if not out_dir.is_dir():
+        return []
+    found = []
+    for meta in out_dir.glob("*/session.yaml"):
+        try:
+            info = yaml.safe_load(meta.read_text()) or {}
+        except yaml.YAMLError:
+            continue
+        if session_protocol(info) == "nominal_scan" and info.get("object") == object_id:
+            for index, ep in episode_files(meta.parent).items():
+                if episode_state(ep) == COMPLETE:
+                    found.append((str(info.get("created", "")), str(meta.parent), index, ep))
+    return [ep for *_key, ep in sorted(found)]
+
+
+def find_nominal(out_dir: Path, object_id: str) -> Path | None:
+    """The newest complete nominal_scan episode of ``object_id`` under ``out_dir`` (:func:`nominal_scans`):
+    an aborted newer scan never hides an older complete one."""
+    scans = nominal_scans(out_dir, object_id)
+    return scans[-1] if scans else None
