@@ -962,7 +962,7 @@ class RefineEngine:
                 history.append(got)
                 terms = {k_: torch.cat([r[1][k_] for r in results]) for k_ in results[0][1]}
                 if rows is None:
-                    loss_vec, last_terms = got, terms
+                    loss_vec, last_terms = got.clone(), terms  # history keeps its own epoch's
                 else:
                     loss_vec[rows] = got
                     for k_, v_ in terms.items():
