@@ -699,29 +699,16 @@ class _Adam:
         self.steps = torch.zeros(c.shape[0], 1, dtype=torch.float64, device=c.device)
 
     def step(self, grad: Tensor, rows: Tensor | None) -> None:
+        """One Adam step on ``rows`` (``None``: every row) with their gradient ``grad``."""
         b1, b2 = self.betas
         sel = slice(None) if rows is None else rows
-        m = (
-            self.m[sel].mul_(b1).add_(grad, alpha=1 - b1)
-            if rows is None
-            else self.m[sel] * b1 + grad * (1 - b1)
-        )
-        v = (
-            self.v[sel].mul_(b2).addcmul_(grad, grad, value=1 - b2)
-            if rows is None
-            else self.v[sel] * b2 + grad * grad * (1 - b2)
-        )
-        if rows is not None:
-            self.m[rows], self.v[rows] = m, v
+        m = self.m[sel] * b1 + grad * (1 - b1)
+        v = self.v[sel] * b2 + grad * grad * (1 - b2)
         k = self.steps[sel] + 1
-        self.steps[sel] = k
+        self.m[sel], self.v[sel], self.steps[sel] = m, v, k
         bc1 = (1 - b1**k).float()
         bc2 = (1 - b2**k).float()
-        upd = (self.lr / bc1) * m / (v.sqrt() / bc2.sqrt() + self.eps)
-        if rows is None:
-            self.c.sub_(upd)
-        else:
-            self.c[rows] -= upd
+        self.c[sel] -= (self.lr / bc1) * m / (v.sqrt() / bc2.sqrt() + self.eps)
 
 
 _GRIDS: OrderedDict[tuple[Any, ...], TabulatedObject] = OrderedDict()
