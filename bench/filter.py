@@ -163,6 +163,13 @@ def _paper_model(device: torch.device) -> Virdo:
     return model
 
 
+def _fast_label(fast: RefineConfig) -> str:
+    """``RefineConfig.fast()``'s settings in a few words."""
+    we = "evaluated only" if fast.warm_epochs == 0 else f"{fast.warm_epochs} epochs"
+    xe = fast.explorer_epochs if fast.explorer_epochs is not None else fast.epochs
+    return f"grid, warm: {we}, explorers: {min(xe, fast.epochs)}"
+
+
 def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     data = synthetic_training_data(
         1, 1, 0, 4, surface_points=4000, off_points=2000, cloud_points=3000, seed=0
@@ -229,7 +236,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
     variants[f"filter step (engine {auto})"] = ParticleFilter(
         model, alpha, nominal, FilterConfig(particles=n, refine=rcfg), seed=0
     )
-    variants[f"filter step, fast (grid + {fast.warm_epochs} warm epochs)"] = ParticleFilter(
+    variants[f"filter step, fast ({_fast_label(fast)})"] = ParticleFilter(
         model, alpha, nominal, FilterConfig(particles=n, refine=replace(fast, dtype=auto)), seed=0
     )
 
@@ -284,7 +291,7 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
         f"median (min) of {args.repeats}; load average {load0[0]:.1f} -> {load1[0]:.1f}"
     )
     print(
-        f"  {'variant':46s} {'wall s':>15s} {'cpu s/thread':>12s} {'epochs':>6s} "
+        f"  {'variant':62s} {'wall s':>15s} {'cpu s/thread':>12s} {'epochs':>6s} "
         f"{'hyper':>7s} {'sdf':>7s} {'backward':>8s} {'other':>7s} {'faults':>7s}"
     )
     base = statistics.median(got[next(iter(variants))]["wall"])
@@ -300,10 +307,11 @@ def bench_step(args: argparse.Namespace, device: torch.device) -> None:
         )
         br += f" {int(statistics.median(g['faults'])):7d}"
         speed = f"  x{base / w_med:.1f}" if args.baseline and name != next(iter(variants)) else ""
-        print(f"  {name:46s} {w_med:7.3f} ({w_min:5.3f}) {cpu:12.3f} {ep} {br}{speed}")
+        print(f"  {name:62s} {w_med:7.3f} ({w_min:5.3f}) {cpu:12.3f} {ep} {br}{speed}")
     print(
-        "  epochs: mean Refine epochs per particle (a filter's warm particles run fewer: "
-        "RefineConfig.warm_epochs); the filter rows time step t = 1"
+        "  epochs: mean Refine passes per particle (a filter's warm particles run fewer, or only the last "
+        "epoch's forward: RefineConfig.warm_epochs; its explorers RefineConfig.explorer_epochs); the filter "
+        "rows time step t = 1"
     )
     print("  goal: <= 1.0 s per filter step on a 2-core AVX2 CPU (the paper: 0.7 s on an A6000)")
 
@@ -401,7 +409,7 @@ def bench_chamfer(args: argparse.Namespace, device: torch.device) -> None:
         we = wrench_errors(np.stack([a for a, _ in wr]), np.stack([b for _, b in wr]))
         est_of[label] = float(np.nanmean(np.asarray(est)[:, 0]))
         print(
-            f"  filter, {label:32s}est {fmt(est)}  pred {fmt(pred)}  "
+            f"  filter, {label:56s}est {fmt(est)}  pred {fmt(pred)}  "
             f"wrench pred {we.wrench_norm_mean:.3f}  ({np.mean(secs):.3f} s/step)"
         )
     _fast_vs_exact(est_of, args)
@@ -413,7 +421,7 @@ def _chamfer_variants(args: argparse.Namespace) -> list[tuple[str, RefineConfig]
     return [
         ("e = 0 epochs", RefineConfig(epochs=0, points=args.points)),
         (f"e = {args.epochs} epochs (exact)", RefineConfig(epochs=args.epochs, points=args.points)),
-        (f"e = {args.epochs}, fast (grid, warm {fast.warm_epochs})", fast),
+        (f"e = {args.epochs}, fast ({_fast_label(fast)})", fast),
         (f"e = {3 * args.epochs} epochs", RefineConfig(epochs=3 * args.epochs, points=args.points)),
     ]
 
@@ -488,7 +496,7 @@ def bench_recorded(args: argparse.Namespace, device: torch.device) -> None:
                 est.append(cd(e.sdf, tr.truth[t].surface))
         est_of[label] = float(np.nanmean(est))
         print(
-            f"  filter, {label:32s}est {np.nanmean(est):7.4f} ({np.nanstd(est):.3f})  "
+            f"  filter, {label:56s}est {np.nanmean(est):7.4f} ({np.nanstd(est):.3f})  "
             f"{np.mean(secs):.3f} s/step, {np.mean(epochs):.2f} epochs per particle"
         )
     _fast_vs_exact(est_of, args)

@@ -36,7 +36,8 @@ The Refine step itself (L_geo, Adam on the particles, the batched engine that ru
 :mod:`virdo.refine`; this module is the filter's logic around it. The filter tells Refine which particles
 are *warm* (:attr:`ParticleFilter.warm`: resampled at the step before, so already refined once; the
 explorers and every particle at ``t = 0`` are cold): with ``RefineConfig.warm_epochs`` (as in
-``RefineConfig.fast()``, what live estimation runs) they take fewer epochs.
+``RefineConfig.fast()``, what live estimation runs) they take fewer epochs or none, and with
+``RefineConfig.explorer_epochs`` the explorers beside them fewer than ``epochs``.
 
 **Unseen objects** (paper sec. 4.5.1): :func:`infer_object_code` fits a new object code by gradient descent on
 L_nominal (Eq. 1 and its regularizers) with the object module frozen, from ``alpha ~ N(0, 0.01^2)``.

@@ -121,7 +121,8 @@ class LiveConfig:
         if not self.fast:
             return fc
         fast = RefineConfig.fast()
-        return fc.with_overrides(refine={"object_grid": fast.object_grid, "warm_epochs": fast.warm_epochs})
+        keep = ("object_grid", "warm_epochs", "explorer_epochs")
+        return fc.with_overrides(refine={k: getattr(fast, k) for k in keep})
 
 
 @dataclass

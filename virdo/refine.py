@@ -34,8 +34,9 @@ is organised around what actually changes (:class:`RefineEngine`):
   :mod:`virdo.sdf_grid`): it is frozen during filtering, so its value and gradient at the deformed points
   are interpolated from nodes evaluated once per object, near the surface; D, which depends on the
   particle, stays a network. Particles the filter already refined at the previous step (*warm*) can run
-  fewer epochs (``RefineConfig.warm_epochs``); Adam then keeps a step count per particle (:class:`_Adam`).
-  ``RefineConfig.fast()`` is both, what live estimation uses.
+  fewer epochs, or none (``RefineConfig.warm_epochs``; with 0 they are only evaluated), and the explorers
+  drawn beside them fewer than ``epochs`` (``RefineConfig.explorer_epochs``); Adam then keeps a step count
+  per particle (:class:`_Adam`). ``RefineConfig.fast()`` is the grid with both, what live estimation uses.
 - On CPU the SDF pass runs a cache-sized chunk of particles at a time (forward, loss and backward
   together; ``RefineConfig.chunk``). With ``torch.get_num_threads() > 1`` the chunks are split over that
   many threads, each running its products on one intra-op thread (``RefineEngine.split_particles``): the
@@ -136,7 +137,13 @@ class RefineConfig:
         warm_epochs: epochs for *warm* particles, those the filter refined at the previous step and
             propagated (its explorers and every particle at t = 0 are cold and run ``epochs``); a warm one
             takes part in the first ``warm_epochs - 1`` epochs and in the last, whose forward pass gives
-            every particle's reported loss on the same subsample. ``None`` = ``epochs`` for all (the paper).
+            every particle's reported loss on the same subsample. 0: warm particles are not moved, only
+            evaluated in the last epoch (a forward pass, no backward). ``None`` = ``epochs`` for all (the
+            paper).
+        explorer_epochs: epochs for cold particles refined beside warm ones (the filter's explorers, drawn
+            fresh from the prior at t >= 1), in the same pattern: the first ``explorer_epochs - 1`` and the
+            last. Every particle at t = 0 is cold with no warm one beside it and runs ``epochs``. ``None`` =
+            ``epochs``. Only with ``warm_epochs`` set.
         weights / loss: lambda_5..lambda_8 and delta (:mod:`virdo.losses`).
     """
 
@@ -153,6 +160,7 @@ class RefineConfig:
     fused_kernels: bool = True
     object_grid: int = 0
     warm_epochs: int | None = None
+    explorer_epochs: int | None = None
     weights: LossWeights = field(default_factory=LossWeights)
     loss: LossOptions = field(default_factory=LossOptions)
 
@@ -175,17 +183,26 @@ class RefineConfig:
                 f"RefineConfig.object_grid must be 0 (off) or a positive multiple of {BRICK} "
                 f"(cells per axis, e.g. 256), got {g!r}"
             )
-        we = self.warm_epochs
-        if we is not None and (isinstance(we, bool) or not isinstance(we, int) or we < 1):
-            raise FilterError(f"RefineConfig.warm_epochs must be an integer >= 1 or None, got {we!r}")
+        for name, lo in (("warm_epochs", 0), ("explorer_epochs", 1)):
+            we = getattr(self, name)
+            if we is not None and (isinstance(we, bool) or not isinstance(we, int) or we < lo):
+                raise FilterError(f"RefineConfig.{name} must be an integer >= {lo} or None, got {we!r}")
+        if self.explorer_epochs is not None and self.warm_epochs is None:
+            raise FilterError(
+                "RefineConfig.explorer_epochs needs warm_epochs: explorers are the cold particles refined "
+                "beside warm ones; set warm_epochs too (RefineConfig.fast() does), or leave it None"
+            )
 
     @classmethod
     def fast(cls, **overrides: Any) -> RefineConfig:
         """The settings that keep pace with a running rig (``rig collect --live``, ``rig estimate``): O from
-        a 256-cell grid, and 1 epoch (the last) for warm particles, ``epochs`` for cold ones (the explorers,
-        and every particle at t = 0). ``bench/filter.py`` measures their time and their Chamfer against the
-        exact step's (synthetic paddles and recorded trajectories)."""
-        return cls(**{"object_grid": 256, "warm_epochs": 1, **overrides})
+        a 256-cell grid; warm particles only evaluated (``warm_epochs = 0``), the explorers beside them 8
+        epochs, every particle at t = 0 ``epochs``. ``bench/filter.py`` measures their time and their
+        Chamfer against the exact step's (synthetic paddles and recorded trajectories); the figures behind
+        the choice are in ``docs/results/filter_speed.md`` (on recorded trajectories one Adam step more for
+        the warm particles changed the estimation Chamfer by < 0.1 %, 8 explorer epochs instead of 10 by
+        +0.4 %)."""
+        return cls(**{"object_grid": 256, "warm_epochs": 0, "explorer_epochs": 8, **overrides})
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -896,9 +913,10 @@ class RefineEngine:
         self.last_history = history
         self.last_particle_epochs = 0
         for epoch in range(epochs if train else 1):  # epochs = 0 (or no c): evaluate the loss only
-            rows = active_at(epoch) if train else None  # None: every particle
+            # rows refined (None: every particle) and rows only evaluated (warm ones with warm_epochs = 0)
+            rows, frozen = active_at(epoch) if train else (None, None)
             k = self.rng.choice(m, cfg.points, replace=False) if m > cfg.points else np.arange(m)
-            if rows is not None and rows.numel() == 0:
+            if rows is not None and rows.numel() == 0 and frozen is None:
                 continue  # every particle is warm and sits this epoch out (the draw keeps the rng stream)
             kt = torch.from_numpy(k).to(dev)
             on, nrm = cloud_t[kt], normals_t[kt]
@@ -911,78 +929,124 @@ class RefineEngine:
                 ).to(dev)
                 x = torch.cat([on, cloud_t[ko] + off[:, None] * normals_t[ko]])
                 target = torch.cat([torch.zeros(on.shape[0], device=dev), off])
-            ca = (c if rows is None else c[rows]).detach().requires_grad_(train)
-            na = ca.shape[0]
-            self.last_particle_epochs += na
-            t0 = self._now()
-            with torch.enable_grad():
-                z = model.force_code(f.expand(na, 6), ca, p.expand(na, -1))
-                wb = self.deform_weights(z)
-                t1 = self._now()
-                t["hyper"] += t1 - t0
-                grads = [torch.empty_like(q) for q in wb] if train else []  # every chunk writes its rows
-                step = (cfg.chunk if cfg.chunk is not None else self._auto_chunk(x.shape[0])) or na
-                # at least one chunk per thread when there are particles enough (an epoch of the 10
-                # explorers alone: 2 x 5 on two threads, not 10 on one)
-                workers = self._workers(max(-(-na // step), na))
-                bounds = self._chunks(na, step, workers)
-                wbd = [q.detach() for q in wb]
-                near = (
-                    None
-                    if self.tree is None or self.nominal is None
-                    else _NearestNominal(self.tree, self.nominal, on)
+            tree, nom = self.tree, self.nominal
+            near = None if tree is None or nom is None else _NearestNominal(tree, nom, on)
+            groups = [(rows, train)] if frozen is None else [(rows, True), (frozen, False)]
+            got_all = torch.zeros(n, device=dev) if frozen is not None else None
+            for sel, trains in groups:
+                if sel is not None and sel.numel() == 0:
+                    continue
+                ca = (c if sel is None else c[sel]).detach().requires_grad_(trains)
+                got, terms = self._pass(
+                    ca, f, p, x, on.shape[0], nrm, target, need_g, trains, near, sel, adam
                 )
-                args = (x, on.shape[0], nrm, target, need_g, train, wbd, grads, near)
-                tp = self._now()
-                if workers > 1:  # particles split over threads, one intra-op thread each
-                    pool = _chunk_pool(workers)
-                    results = list(pool.map(self._chunk_pass, bounds, *([a] * len(bounds) for a in args)))
+                if got_all is not None:
+                    got_all[sel] = got
                 else:
-                    results = [self._chunk_pass(b, *args) for b in bounds]
-                wall = self._now() - tp
-                busy = sum(sum(r[2]) for r in results)
-                scale = wall / busy if workers > 1 and busy > 0 else 1.0  # thread-seconds -> wall share
-                for r in results:
-                    for key, dt_ in zip(("sdf", "loss", "backward_sdf"), r[2], strict=True):
-                        t[key] += dt_ * scale
-                got = torch.cat([r[0] for r in results])
-                history.append(got)
-                terms = {k_: torch.cat([r[1][k_] for r in results]) for k_ in results[0][1]}
-                if rows is None:
+                    history.append(got)
+                if sel is None:
                     loss_vec, last_terms = got.clone(), terms  # history keeps its own epoch's
                 else:
-                    loss_vec[rows] = got
+                    loss_vec[sel] = got
                     for k_, v_ in terms.items():
-                        last_terms.setdefault(k_, torch.zeros(n, device=dev))[rows] = v_
-                if not train:
-                    break
-                t4 = self._now()
-                torch.autograd.backward(wb, grads)
-                t5 = self._now()
-            assert ca.grad is not None
-            adam.step(ca.grad, rows)
-            t6 = self._now()
-            t["backward_hyper"] += t5 - t4
-            t["optimizer"] += t6 - t5
+                        last_terms.setdefault(k_, torch.zeros(n, device=dev))[sel] = v_
+            if got_all is not None:
+                history.append(got_all)
+            if not train:
+                break
         self.calls += 1
         return RefineResult(c, loss_vec, last_terms, dict(t))
 
-    def _schedule(self, n: int, warm: Any | None) -> Callable[[int], Tensor | None]:
-        """``epoch -> rows`` refined in that epoch (``None``: all): warm particles take part in the first
-        ``warm_epochs - 1`` epochs and the last, cold ones in all (:class:`RefineConfig`)."""
+    def _pass(
+        self,
+        ca: Tensor,
+        f: Tensor,
+        p: Tensor,
+        x: Tensor,
+        n_on: int,
+        nrm: Tensor,
+        target: Tensor | None,
+        need_g: bool,
+        train: bool,
+        near: _NearestNominal | None,
+        rows: Tensor | None,
+        adam: _Adam,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """One epoch's pass over particles ``ca`` (rows ``rows`` of the refined set, ``None``: all): Psi_d,
+        the chunked SDF passes with their losses and, when ``train``, the backward and the Adam step of
+        those rows. Returns their losses and loss terms."""
         cfg = self.config
+        t = self.timings
+        na = ca.shape[0]
+        self.last_particle_epochs += na
+        t0 = self._now()
+        with torch.enable_grad() if train else torch.no_grad():
+            z = self.model.force_code(f.expand(na, 6), ca, p.expand(na, -1))
+            wb = self.deform_weights(z)
+            t1 = self._now()
+            t["hyper"] += t1 - t0
+            grads = [torch.empty_like(q) for q in wb] if train else []  # every chunk writes its rows
+            step = (cfg.chunk if cfg.chunk is not None else self._auto_chunk(x.shape[0])) or na
+            # at least one chunk per thread when there are particles enough (an epoch of the 10
+            # explorers alone: 2 x 5 on two threads, not 10 on one)
+            workers = self._workers(max(-(-na // step), na))
+            bounds = self._chunks(na, step, workers)
+            wbd = [q.detach() for q in wb]
+            args = (x, n_on, nrm, target, need_g, train, wbd, grads, near)
+            tp = self._now()
+            if workers > 1:  # particles split over threads, one intra-op thread each
+                pool = _chunk_pool(workers)
+                results = list(pool.map(self._chunk_pass, bounds, *([a] * len(bounds) for a in args)))
+            else:
+                results = [self._chunk_pass(b, *args) for b in bounds]
+            wall = self._now() - tp
+            busy = sum(sum(r[2]) for r in results)
+            scale = wall / busy if workers > 1 and busy > 0 else 1.0  # thread-seconds -> wall share
+            for r in results:
+                for key, dt_ in zip(("sdf", "loss", "backward_sdf"), r[2], strict=True):
+                    t[key] += dt_ * scale
+            got = torch.cat([r[0] for r in results])
+            terms = {k_: torch.cat([r[1][k_] for r in results]) for k_ in results[0][1]}
+            if not train:
+                return got, terms
+            t4 = self._now()
+            torch.autograd.backward(wb, grads)
+            t5 = self._now()
+        assert ca.grad is not None
+        adam.step(ca.grad, rows)
+        t6 = self._now()
+        t["backward_hyper"] += t5 - t4
+        t["optimizer"] += t6 - t5
+        return got, terms
+
+    def _schedule(self, n: int, warm: Any | None) -> Callable[[int], tuple[Tensor | None, Tensor | None]]:
+        """``epoch -> (rows refined, rows only evaluated)`` (``None``: all / none): warm particles take part
+        in the first ``warm_epochs - 1`` epochs and the last (with ``warm_epochs = 0`` they are only
+        evaluated, in the last), cold ones beside them (explorers) in the first ``explorer_epochs - 1`` and
+        the last, or in all (:class:`RefineConfig`)."""
+        cfg = self.config
+        last = cfg.epochs - 1
         we = cfg.warm_epochs
         if warm is None or we is None or we >= cfg.epochs:
-            return lambda epoch: None
+            return lambda epoch: (None, None)
         wm = torch.as_tensor(warm, dtype=torch.bool, device=self.device).reshape(-1)
         if wm.shape[0] != n:
             raise FilterError(f"warm must have one flag per particle ({n}), got {wm.shape[0]}")
         if not bool(wm.any()):
-            return lambda epoch: None
+            return lambda epoch: (None, None)
+        xe = min(cfg.explorer_epochs or cfg.epochs, cfg.epochs)
         cold_rows = torch.nonzero(~wm).reshape(-1)
+        warm_rows = torch.nonzero(wm).reshape(-1)
 
-        def rows(epoch: int) -> Tensor | None:
-            return None if epoch < we - 1 or epoch == cfg.epochs - 1 else cold_rows
+        def rows(epoch: int) -> tuple[Tensor | None, Tensor | None]:
+            warm_in = epoch < we - 1 or (epoch == last and we >= 1)
+            cold_in = epoch < xe - 1 or epoch == last
+            frozen = warm_rows if epoch == last and we == 0 else None
+            if warm_in and cold_in:
+                return None, None
+            if cold_in:
+                return cold_rows, frozen
+            return (warm_rows if warm_in else cold_rows[:0]), None
 
         return rows
 

@@ -596,6 +596,49 @@ def test_warm_particles_run_their_epochs_and_every_loss_is_the_last_epochs(train
         eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=torch.ones(4, dtype=torch.bool))
 
 
+def test_explorers_run_their_own_epochs(trained: Virdo, data) -> None:
+    step = data.test_trajectories[0].steps[1]
+    obj = data.objects[step.object_index]
+    alpha = trained.object_code(step.object_index)
+    c0 = torch.from_numpy(
+        np.random.default_rng(0).normal(0, 0.01, (6, trained.cfg.contact_dim)).astype(np.float32)
+    )
+    warm = torch.tensor([True, True, True, False, False, False])
+
+    def sizes(**kw: int) -> tuple[list[int], int, torch.Tensor]:
+        cfg = RefineConfig(epochs=5, points=100, dtype="float32", **kw)
+        eng = RefineEngine(trained, alpha, obj.points, cfg, np.random.default_rng(1))
+        res = eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=warm)
+        assert torch.equal(res.loss, eng.last_history[-1])  # every loss from the last epoch's subsample
+        return [h.shape[0] for h in eng.last_history], eng.last_particle_epochs, res.particles
+
+    # explorers: epochs 0, 1 and the last; warm ones: the last; epochs 2 and 3 have nobody
+    assert sizes(warm_epochs=1, explorer_epochs=3)[:2] == ([3, 3, 6], 3 * 3 + 3 * 1)
+    # warm particles with more epochs than the explorers: they have the middle epoch to themselves
+    assert sizes(warm_epochs=3, explorer_epochs=2)[:2] == ([6, 3, 6], 3 * 3 + 3 * 2)
+    # explorer_epochs = epochs is the schedule without it; more than epochs is capped
+    plain = sizes(warm_epochs=2)
+    for xe in (5, 9):
+        same = sizes(warm_epochs=2, explorer_epochs=xe)
+        assert same[:2] == plain[:2] == ([6, 3, 3, 3, 6], 3 * 5 + 3 * 2)
+        assert torch.equal(same[2], plain[2])
+    # at t = 0 (no warm particle) every particle runs every epoch
+    cfg = RefineConfig(epochs=5, points=100, dtype="float32", warm_epochs=1, explorer_epochs=2)
+    eng = RefineEngine(trained, alpha, obj.points, cfg, np.random.default_rng(1))
+    eng.refine(c0, step.wrench, step.pose, step.cloud, step.normals, warm=torch.zeros(6, dtype=torch.bool))
+    assert eng.last_particle_epochs == 30
+    # warm_epochs = 0: the warm particles are not moved, only evaluated in the last epoch (forward only)
+    hist, pe, moved = sizes(warm_epochs=0)
+    assert hist == [3, 3, 3, 3, 6] and pe == 3 * 5 + 3
+    assert torch.equal(moved[:3], c0[:3])
+    assert torch.allclose(moved[3:], plain[2][3:], atol=1e-6)  # the cold ones as without the schedule
+    assert sizes(warm_epochs=0, explorer_epochs=2)[:2] == ([3, 6], 3 * 2 + 3)
+    with pytest.raises(FilterError, match="explorer_epochs needs warm_epochs"):
+        RefineConfig(explorer_epochs=3)
+    with pytest.raises(FilterError, match="explorer_epochs must be an integer >= 1"):
+        RefineConfig(warm_epochs=1, explorer_epochs=0)
+
+
 def test_filter_marks_resampled_particles_warm_and_explorers_cold(trained: Virdo, data) -> None:
     traj = data.test_trajectories[0]
     obj = data.objects[traj.object_index]
@@ -606,8 +649,13 @@ def test_filter_marks_resampled_particles_warm_and_explorers_cold(trained: Virdo
     assert pf.engine.last_particle_epochs == 8 * 3  # t = 0: every particle cold
     pf.predict(traj.steps[1].action, next_pose=traj.steps[1].pose)
     assert pf.warm is not None and pf.warm.tolist() == [False, False] + [True] * 6  # 25 % explorers first
+    before = pf.particles.clone()
+    res = pf.engine.refine(before, traj.steps[1].wrench, traj.steps[1].pose, traj.steps[1].cloud,
+                           traj.steps[1].normals, warm=pf.warm)  # fmt: skip
+    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 1  # the warm ones: evaluated in the last epoch
+    assert torch.equal(res.particles[2:], before[2:]) and not torch.equal(res.particles[:2], before[:2])
     pf.estimate(traj.steps[1])
-    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 1  # the warm ones: the last epoch only
+    assert pf.engine.last_particle_epochs == 2 * 3 + 6 * 1
     pf.reset()
     assert pf.warm is None
 

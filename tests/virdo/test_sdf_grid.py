@@ -100,10 +100,11 @@ def test_bad_grid_settings_are_refused_with_the_rule() -> None:
         TabulatedObject(net, cells=64, bound=-1.0)
     with pytest.raises(FilterError, match="object_grid must be 0"):
         RefineConfig(object_grid=100)
-    with pytest.raises(FilterError, match="warm_epochs"):
-        RefineConfig(warm_epochs=0)
+    with pytest.raises(FilterError, match="warm_epochs must be an integer >= 0"):
+        RefineConfig(warm_epochs=-1)
     fast = RefineConfig.fast(epochs=6)
-    assert fast.object_grid == 256 and fast.warm_epochs == 1 and fast.epochs == 6
+    assert fast.object_grid == 256 and fast.warm_epochs == 0 and fast.explorer_epochs == 8
+    assert fast.epochs == 6
 
 
 def test_engines_of_one_object_share_its_grid_and_a_changed_model_gets_a_new_one() -> None:
