@@ -188,7 +188,18 @@ def acl_fragment(
     (its queryables, streams and liveliness token come from there). Give the same fragment to every host.
     The default permission is **deny**; then, for the remote side of each link:
 
-    - **command hosts**: every message is allowed, in both directions, on every key (``**``).
+    - **command hosts**: without ``host_devices``, every message is allowed, in both directions, on every
+      key (``**``). With ``host_devices``:
+      - allowed both ways on every key: ``query``, ``reply``, ``declare_subscriber``, ``liveliness_query``,
+        ``declare_liveliness_subscriber`` (they may command, query and read everything); *to* them on every
+        key: ``put``, ``delete``, ``declare_queryable``, ``liveliness_token``;
+      - allowed *from* them: ``put``, ``delete``, ``declare_queryable`` and ``liveliness_token`` only on
+        the keys of their own devices (``rig/<rig>/<device>/**``, ``rig/<rig>/alive/<device>``) and on the
+        commanding process's keys: its token ``rig/<rig>/commander/**``, the steps ``rig/<rig>/steps`` and
+        the live estimates ``rig/<rig>/estimate/**``;
+      - denied *from* them: ``reply`` on the keys of a device ``host_devices`` gives another host; *to*
+        them: ``query`` on those keys. So a command host that is not the sim world's host can neither
+        publish ``rig/<rig>/sim/truth`` nor answer ``rig/<rig>/sim/mount``, yet it queries both.
     - **other hosts of the rig** (``all_hosts`` minus ``command_hosts``):
       - allowed both ways on every key: ``declare_subscriber`` (they may subscribe to everything),
         ``reply``, ``liveliness_query``, ``declare_liveliness_subscriber``;
@@ -209,10 +220,11 @@ def acl_fragment(
 
     Zenoh matches a rule only when the message's key expression is *included* in one of the rule's
     (verified with zenoh 1.10.2): a deny on ``rig/r/arm/**`` does not catch a query or put on ``rig/**``.
-    That is why queries, and with ``host_devices`` publications, from non-command hosts are allow-lists.
-    Without ``host_devices``, a *wildcard* put from a non-command host (``rig/**``, ``rig/r/*/move``)
-    still reaches subscribers on the arm's keys; queries never do. ``open_queries`` are key expressions
-    other hosts may query (e.g. a recorder's status); they must not intersect a protected device's keys.
+    That is why queries from non-command hosts, and with ``host_devices`` publications, queryables and
+    tokens from every host, are allow-lists. Without ``host_devices``, a *wildcard* put from a non-command
+    host (``rig/**``, ``rig/r/*/move``) still reaches subscribers on the arm's keys; queries never do.
+    ``open_queries`` are key expressions other hosts may query (e.g. a recorder's status); they must not
+    intersect a protected device's keys.
     Keys under ``@`` (Zenoh's admin space, zenoh-ext advanced publishers) match no rule: denied.
     """
     _check_chunk(rig_name, "rig name")
@@ -248,7 +260,7 @@ def acl_fragment(
                         f"host_devices: device {dev!r} is protected but runs on {host!r}, which is not in "
                         f"command_hosts {commanders}: add {host!r} to command_hosts"
                     )
-            if host in observers and devs:
+            if devs:
                 own[host] = list(dict.fromkeys(devs))
     if isinstance(open_queries, str):
         raise ConfigError(
@@ -283,11 +295,41 @@ def acl_fragment(
         }
 
     both = ["ingress", "egress"]
-    rules = [rule("command-hosts-all", "allow", both, ALL_MESSAGES, ["**"])]
+    if own is None:
+        rules = [rule("command-hosts-all", "allow", both, ALL_MESSAGES, ["**"])]
+    else:  # every host writes only its own devices' keys; command hosts also the commanding process's
+        commanding = [f"rig/{rig_name}/commander/**", f"rig/{rig_name}/steps", *estimates]
+        rules = [
+            rule("command-hosts-any", "allow", both, ("query", *_SHARED_MESSAGES), ["**"]),
+            rule("command-hosts-to", "allow", ["egress"], _OWNED_MESSAGES, ["**"]),
+            rule("command-hosts-commanding", "allow", ["ingress"], _OWNED_MESSAGES, commanding),
+        ]
     subjects: list[dict[str, Any]] = [{"id": f"{p}-command-hosts", "cert_common_names": commanders}]
     policies: list[dict[str, Any]] = [
-        {"id": f"{p}-command-hosts", "rules": [f"{p}-command-hosts-all"], "subjects": [f"{p}-command-hosts"]}
+        {"id": f"{p}-command-hosts", "rules": [r["id"] for r in rules], "subjects": [f"{p}-command-hosts"]}
     ]
+    if own is not None:
+        for host in commanders:
+            mine = own.get(host, [])
+            others = [d for h, devs in own.items() if h != host for d in devs if d not in mine]
+            host_rules = []
+            if mine:
+                keys = [f"rig/{rig_name}/{d}/**" for d in mine] + [f"rig/{rig_name}/alive/{d}" for d in mine]
+                host_rules.append(rule(f"host-{host}-publish", "allow", ["ingress"], _OWNED_MESSAGES, keys))
+            if others:  # it answers for no other host's device, and is asked for none
+                keys = [f"rig/{rig_name}/{d}/**" for d in dict.fromkeys(others)]
+                host_rules.append(rule(f"host-{host}-others-from", "deny", ["ingress"], ["reply"], keys))
+                host_rules.append(rule(f"host-{host}-others-to", "deny", ["egress"], ["query"], keys))
+            if host_rules:
+                rules += host_rules
+                subjects.append({"id": f"{p}-host-{host}", "cert_common_names": [host]})
+                policies.append(
+                    {
+                        "id": f"{p}-host-{host}",
+                        "rules": [r["id"] for r in host_rules],
+                        "subjects": [f"{p}-host-{host}"],
+                    }
+                )
     if observers:
         common = [
             rule("hosts-shared", "allow", both, _SHARED_MESSAGES, ["**"]),
@@ -306,6 +348,8 @@ def acl_fragment(
         subjects.append({"id": f"{p}-hosts", "cert_common_names": observers})
         policies.append({"id": f"{p}-hosts", "rules": [r["id"] for r in common], "subjects": [f"{p}-hosts"]})
         for host, devs in (own or {}).items():
+            if host not in observers:
+                continue
             keys = [f"rig/{rig_name}/{d}/**" for d in devs] + [f"rig/{rig_name}/alive/{d}" for d in devs]
             rules.append(rule(f"host-{host}-publish", "allow", ["ingress"], _OWNED_MESSAGES, keys))
             subjects.append({"id": f"{p}-host-{host}", "cert_common_names": [host]})

@@ -292,7 +292,30 @@ def test_acl_fragment_shape_and_zenoh_accepts_it() -> None:
     acl = frag["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["rig-lab-command-hosts-all"]["messages"] == list(ALL_MESSAGES)
+    # With host_devices a command host writes only its own devices' keys and the commanding process's.
+    assert "rig-lab-command-hosts-all" not in rules
+    assert set(rules["rig-lab-command-hosts-any"]["messages"]) | set(
+        rules["rig-lab-command-hosts-to"]["messages"]
+    ) == set(ALL_MESSAGES)
+    assert rules["rig-lab-command-hosts-commanding"]["key_exprs"] == [
+        "rig/lab/commander/**",
+        "rig/lab/steps",
+        "rig/lab/estimate/**",
+    ]
+    assert rules["rig-lab-host-arm-host-publish"]["key_exprs"] == [
+        "rig/lab/arm/**",
+        "rig/lab/ft/**",
+        "rig/lab/alive/arm",
+        "rig/lab/alive/ft",
+    ]
+    assert rules["rig-lab-host-ws-others-from"]["key_exprs"] == [
+        "rig/lab/scanner/**",
+        "rig/lab/arm/**",
+        "rig/lab/ft/**",
+    ]
+    assert rules["rig-lab-host-ws-others-from"]["messages"] == ["reply"]
+    assert rules["rig-lab-host-ws-others-to"]["messages"] == ["query"]
+    assert "rig-lab-host-ws-publish" not in rules  # ws runs no device
     assert rules["rig-lab-hosts-protected-from"]["key_exprs"] == ["rig/lab/arm/**"]
     assert rules["rig-lab-host-scanner-pc-publish"]["key_exprs"] == [
         "rig/lab/scanner/**",
@@ -304,9 +327,12 @@ def test_acl_fragment_shape_and_zenoh_accepts_it() -> None:
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert subjects == {
         "rig-lab-command-hosts": ["arm-host", "ws"],
+        "rig-lab-host-arm-host": ["arm-host"],
+        "rig-lab-host-ws": ["ws"],
         "rig-lab-hosts": ["viewer", "scanner-pc"],
         "rig-lab-host-scanner-pc": ["scanner-pc"],
     }
+    assert acl_fragment(RIG, ["a"], ["a"])["access_control"]["rules"][0]["messages"] == list(ALL_MESSAGES)
     for policy in acl["policies"]:
         assert set(policy["rules"]) <= set(rules) and set(policy["subjects"]) <= set(subjects)
     # Zenoh validates access control when a session opens: it must accept every variant we build.
@@ -722,3 +748,121 @@ def test_only_the_sim_world_host_may_write_sim_keys(tmp_path) -> None:
         _ConfigError, match=r"sim devices are split across hosts.*simulated world is one process"
     ):
         load_config(path)
+
+
+@pytest.mark.slow
+def test_a_command_host_that_is_not_the_sim_host_cannot_write_sim_keys(tmp_path, zs: Sessions) -> None:
+    """The sim rig on rt-pc (the sim world's host) and the workstation ws, both command hosts, TLS and the
+    rules from rig/bus.py. ws runs the collect path (claim the arm, mount a tool on sim/mount, move, scan,
+    read sim/truth) and then tries to write the sim world's keys: publish sim/truth (also on wildcard keys),
+    serve sim/mount, declare a liveliness token under sim/**. A tool on rt-pc (the recorder of a collect
+    run there, say) sees none of it: its query on sim/mount is answered by the sim world alone."""
+    import yaml as _yaml
+
+    from drivers.host import DeviceHost
+    from rig import bus as _bus
+    from rig import messages as m
+    from rig.client import RigClient
+    from rig.collect import command_rig
+    from rig.config import load_config, repo_configs_dir
+    from rig.tls import make_lab_certificates
+
+    make_lab_certificates(tmp_path / "certs", {h: ["127.0.0.1"] for h in ("rt-pc", "ws")})
+    raw = _yaml.safe_load((repo_configs_dir() / "sim.yaml").read_text())
+    raw["rig"]["name"] = RIG
+    raw["hosts"] = {h: {"listen": [f"tls/127.0.0.1:{free_port()}"]} for h in ("rt-pc", "ws")}
+    for dev in raw["devices"].values():
+        dev["host"] = "rt-pc"
+    raw["zenoh"]["tls"] = {"root_ca": "certs/ca.pem"}
+    raw["zenoh"]["access_control"] = {"command_hosts": ["rt-pc", "ws"]}
+    path = tmp_path / "lab.yaml"
+    path.write_text(_yaml.safe_dump(raw))
+    cfg = load_config(path)
+    assert cfg.sim_host == "rt-pc"
+    keys = _bus.Keys(RIG)
+    truth_key, mount_key = keys.stream("sim", "truth"), keys.command("sim", "mount")
+
+    with DeviceHost(cfg, "rt-pc", seed=0):
+        ws = zs.open(_bus.tool_session_config(cfg, "ws"))
+        tool = zs.open(_bus.tool_session_config(cfg, "rt-pc"))  # a tool on the sim world's host
+        seen: list[tuple[str, bytes]] = []  # what reaches the rt-pc tool under sim/** and on the steps
+        marker = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            seen.append((str(sample.key_expr), sample.payload.to_bytes()))
+            if str(sample.key_expr) == keys.steps:
+                marker.set()
+
+        zs.hold(tool.declare_subscriber(f"rig/{RIG}/sim/**", on_sample))
+        zs.hold(tool.declare_subscriber(keys.steps, on_sample))
+        tokens: list[str] = []
+        commander_seen = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                tokens.append(str(sample.key_expr))
+                if str(sample.key_expr).startswith(f"rig/{RIG}/commander/"):
+                    commander_seen.set()
+
+        zs.hold(tool.liveliness().declare_subscriber(f"rig/{RIG}/sim/**", on_token, history=True))
+        zs.hold(tool.liveliness().declare_subscriber(keys.all_commanders, on_token, history=True))
+        ws_truths: list[int] = []
+        truth_on_ws = threading.Event()
+
+        def on_truth(sample: zenoh.Sample) -> None:
+            ws_truths.append(_bus.raw_message(sample).sequence)
+            truth_on_ws.set()
+
+        zs.hold(ws.declare_subscriber(truth_key, on_truth))
+
+        # The collect path from ws: it commands the arm and queries the sim world's queryables.
+        client = RigClient(ws, cfg)
+        try:
+            watcher = _bus.AliveWatcher(ws, keys)
+            watcher.wait_for(["arm", "ft", "scanner", "sim"], POSITIVE_WAIT_S * 6)
+            watcher.close()
+            with command_rig(cfg, ws, "acl test"):
+                assert commander_seen.wait(POSITIVE_WAIT_S)  # ws's commander token reached rt-pc
+                client.mount("spatula_1")
+                target = client.pose()
+                target[2, 3] += 0.01
+                moved = client.move_to(target, 0.05, 0.5, 30.0)
+                assert moved.ok, moved.message
+                assert abs(client.pose()[2, 3] - target[2, 3]) < 0.002
+                client.scan(timeout_s=60.0)
+                assert truth_on_ws.wait(POSITIVE_WAIT_S * 6) and ws_truths  # ws reads sim/truth
+        finally:
+            client.close()
+
+        # ws now tries to write the sim world's keys, then sends a marker on the same links.
+        fake_calls: list[str] = []
+        fake_invoked = threading.Event()
+
+        def fake(query: zenoh.Query) -> None:
+            fake_calls.append(str(query.key_expr))
+            fake_invoked.set()
+            query.reply(mount_key, b"FAKE")
+
+        for key in (mount_key, f"rig/{RIG}/sim/**", "rig/**"):
+            zs.hold(ws.declare_queryable(key, fake))
+        zs.hold(ws.liveliness().declare_token(f"rig/{RIG}/sim/forged"))
+        for key in (truth_key, f"rig/{RIG}/*/truth", "rig/**"):
+            ws.put(key, b"forged")
+        commander_seen.clear()
+        zs.hold(ws.liveliness().declare_token(keys.commander("marker")))
+        ws.put(keys.steps, b"marker")
+        assert marker.wait(POSITIVE_WAIT_S) and commander_seen.wait(POSITIVE_WAIT_S)
+
+        assert [k for k, payload in seen if payload == b"forged"] == []
+        assert not [t for t in tokens if t.startswith(f"rig/{RIG}/sim/")], tokens
+        request = m.MountRequest(object_id="spatula_1", surface="table")
+        for key in (mount_key, f"rig/{RIG}/sim/**"):
+            replies = [
+                r.ok.payload.to_bytes()
+                for r in tool.get(key, payload=m.encode(request), timeout=POSITIVE_WAIT_S * 6)
+                if r.ok
+            ]
+            assert b"FAKE" not in replies and replies, (key, replies)
+        mounted = _bus.call(tool, mount_key, request, POSITIVE_WAIT_S * 6)
+        assert mounted.ok, mounted.message  # the sim world's own answer
+        assert not fake_invoked.wait(NEGATIVE_WAIT_S) and fake_calls == []
