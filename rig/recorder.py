@@ -107,7 +107,8 @@ DEFAULT_FLUSH_INTERVAL_S = 0.1
 DEFAULT_ZSTD_LEVEL = 1
 _COMPRESSIONS = ("zstd", "lz4", "none")
 _WRENCH_SCHEMA = schema_of(WrenchSample)
-_TAIL = struct.Struct("<II")  # WrenchSample v1 ends with uint32 status, uint32 lost_before
+#: WrenchSample v1's last 16 bytes: uint32 rdt_sequence, ft_sequence, status, lost_before.
+WRENCH_TAIL = struct.Struct("<IIII")
 
 
 def topic_for_key(key: str) -> str:
@@ -169,6 +170,14 @@ def time_jumped(max_step_ns: int, first_ns: int, last_ns: int, count: int) -> bo
     return max_step_ns > 3 * (last_ns - first_ns) / (count - 1)
 
 
+def count_time_jumped(max_count_step_ns: int, steps_ns: int, counts: int, received: int) -> bool:
+    """Whether the largest device-time step per sample count exceeds 3 mean periods per count (the sums
+    ``steps_ns`` over ``counts``; fewer than 10 samples: never)."""
+    if received < 10 or counts <= 0 or steps_ns <= 0:
+        return False
+    return max_count_step_ns > 3 * steps_ns / counts
+
+
 @dataclass
 class StreamStats:
     """What one recorded bus stream delivered during an episode.
@@ -214,8 +223,23 @@ class StreamStats:
     max_lag_ns: int = 0
     #: Sums for the least-squares slope of the stamp lag against arrival time (``clock_drift_ppm``).
     lag_fit: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])
+    #: Wrench streams: the device-time step between two consecutive sequence numbers *per count of the
+    #: sensor's sample counter* (``ft_sequence``) between them, smallest and largest (ns). Samples lost at the
+    #: sensor or on its UDP link make the counter skip and the device time step over them: per count the
+    #: step stays one period. A step this does not explain is a jump of the device clock (``clock_jumps``).
+    min_count_step_ns: int = 0
+    max_count_step_ns: int = 0
+    #: The sums of those steps (ns) and of the counter's advances over them: the mean period per count.
+    count_fit: list[int] = field(default_factory=lambda: [0, 0])
+    #: The sample counter of the last message received (-1: none, or not a wrench stream).
+    last_counter: int = -1
 
-    def observe(self, seq: int, log_ns: int, pub_ns: int) -> None:
+    def observe(self, seq: int, log_ns: int, pub_ns: int, counter: int | None = None) -> None:
+        """Account for one message: envelope ``seq``, arrival ``log_ns``, device time ``pub_ns`` and, for
+        wrench streams, the sensor's sample counter ``counter`` (``ft_sequence``, uint32)."""
+        prev_counter = self.last_counter
+        if counter is not None:
+            self.last_counter = int(counter) & 0xFFFFFFFF
         if self.received == 0:
             self.first_log_ns, self.first_publish_ns = log_ns, pub_ns
             self.first_sequence = seq
@@ -244,6 +268,16 @@ class StreamStats:
             else:
                 self.max_step_ns = max(self.max_step_ns, step)
                 self.min_step_ns = min(self.min_step_ns, step)
+            advance = (self.last_counter - prev_counter) & 0xFFFFFFFF if counter is not None else 0
+            if prev_counter >= 0 and 0 < advance <= 0x7FFFFFFF:  # not a repeat, restart or reordering
+                per_count = round(step / advance)
+                if self.count_fit[1] == 0:
+                    self.max_count_step_ns = self.min_count_step_ns = per_count
+                else:
+                    self.max_count_step_ns = max(self.max_count_step_ns, per_count)
+                    self.min_count_step_ns = min(self.min_count_step_ns, per_count)
+                self.count_fit[0] += step
+                self.count_fit[1] += advance
         if last == 0 or seq == last + 1:
             self.last_sequence = seq
         elif seq > last:
@@ -265,8 +299,18 @@ class StreamStats:
 
     @property
     def device_time_jumps(self) -> bool:
-        """A step of the device time of more than 3 mean periods between consecutive samples."""
+        """A step of the device time of more than 3 mean periods between consecutive samples (lost sensor
+        samples included: see :attr:`clock_jumps`)."""
         return time_jumped(self.max_step_ns, self.first_publish_ns, self.last_publish_ns, self.received)
+
+    @property
+    def clock_jumps(self) -> bool:
+        """A step of the device time that the sensor's sample counter does not explain: more than 3 mean
+        periods per count (:func:`count_time_jumped`). Without counters (not a wrench stream, or recorded
+        before they were kept): :attr:`device_time_jumps`."""
+        if self.count_fit[1] == 0:
+            return self.device_time_jumps
+        return count_time_jumped(self.max_count_step_ns, *self.count_fit, self.received)
 
     @property
     def clock_drift_ppm(self) -> float | None:
@@ -755,15 +799,17 @@ class EpisodeWriter:
                         f"{topic}: a second publisher ({source}) besides {st.publishers[0]}: another process "
                         "publishes this stream (another rig's devices on the same keys?)"
                     )
-        st.observe(raw.sequence, raw.recv_time_ns, raw.device_time_ns)
         payload = raw.payload
         if msg_type is WrenchSample and len(payload) >= 24:
-            status, lost = _TAIL.unpack_from(payload, len(payload) - 8)
+            _rdt, counter, status, lost = WRENCH_TAIL.unpack_from(payload, len(payload) - 16)
+            st.observe(raw.sequence, raw.recv_time_ns, raw.device_time_ns, counter)
             if lost:
                 st.lost_before_samples += 1
                 st.lost_before_total += lost
             if status:
                 st.status_faults += 1
+        else:
+            st.observe(raw.sequence, raw.recv_time_ns, raw.device_time_ns)
         self._add(cid, raw.recv_time_ns, payload, raw.device_time_ns, raw.sequence)
         st.written += 1
         st.bytes += len(payload)

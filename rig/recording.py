@@ -65,7 +65,14 @@ from rig.contract import (
 )
 from rig.errors import RecordingError, SchemaVersionError
 from rig.messages import STEP_FLAG_WRENCH_UNDERFILLED, StepRecord
-from rig.recorder import McapChunkWriter, StreamStats, load_session, time_jumped
+from rig.recorder import (
+    WRENCH_TAIL,
+    McapChunkWriter,
+    StreamStats,
+    count_time_jumped,
+    load_session,
+    time_jumped,
+)
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -454,10 +461,22 @@ class ChannelSummary:
     stamp_lag_ns: tuple[int, int] | None = None
     #: Wrench streams: how fast the stamps drift from the recorder's clock (ppm; None under 1 s).
     clock_drift_ppm: float | None = None
+    #: Wrench streams: the smallest and largest device-time step per count of the sensor's sample counter
+    #: (ns; None for a recording made before the recorder kept them): one period even over lost samples.
+    count_steps_ns: tuple[int, int] | None = None
+    #: Wrench streams: the sums behind the mean period per count (steps ns, counter advances).
+    count_fit: tuple[int, int] | None = None
+    #: Wrench streams: how many samples the sensor's counter says were lost before they reached the F/T
+    #: node (the sum of ``lost_before``; ``lost_before_samples`` counts the samples that carry one).
+    lost_before_total: int | None = None
 
     @property
     def time_jumps(self) -> bool:
-        """A device-time step of more than 3 mean periods between consecutive samples."""
+        """A jump of the device clock: a device-time step of more than 3 mean periods that samples lost at
+        the sensor (its counter skipping) do not explain. Recordings without the per-count steps: any step of
+        more than 3 mean periods between consecutive samples."""
+        if self.count_steps_ns is not None and self.count_fit is not None:
+            return count_time_jumped(self.count_steps_ns[1], *self.count_fit, self.count)
         if self.time_steps_ns is None:
             return False
         return time_jumped(self.time_steps_ns[1], self.first_log_ns, self.last_log_ns, self.count)
@@ -630,11 +649,27 @@ def _summarize_indexed(ep: Episode, info: EpisodeInfo) -> None:
                 len(st.publishers) or None,
                 _time_steps(st, ch),
                 *_clock(st, ch),
+                *_count_steps(st, ch),
             )
         else:
             first, last = ranges.get(ch.id, [0, 0])
             cs = ChannelSummary(topic, ch.schema_label, n, _rate(n, first, last), first, last)
         info.channels.append(cs)
+
+
+def _count_steps(
+    st: StreamStats, ch: ChannelInfo
+) -> tuple[tuple[int, int] | None, tuple[int, int] | None, int | None]:
+    """A wrench stream's device-time steps per counter count, their sums, and its sensor-lost samples."""
+    if not _is_wrench(ch):
+        return None, None, None
+    if not st.count_fit[1]:
+        return None, None, st.lost_before_total
+    return (
+        (st.min_count_step_ns, st.max_count_step_ns),
+        (st.count_fit[0], st.count_fit[1]),
+        st.lost_before_total,
+    )
 
 
 def _time_steps(st: StreamStats, ch: ChannelInfo) -> tuple[int, int] | None:
@@ -660,9 +695,7 @@ def _is_wrench(ch: ChannelInfo) -> bool:
 
 
 def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
-    import struct
 
-    tail = struct.Struct("<II")
     tallies: dict[str, StreamStats] = {}
     channels = ep.channels  # one pass (for unfinished files this also fills ep.scan)
     step_flags: dict[str, int] = {}
@@ -677,11 +710,13 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
         st = tallies.get(msg.topic)
         if st is None:
             st = tallies[msg.topic] = StreamStats(msg.topic, "", channels[msg.topic].schema_label)
-        st.observe(msg.sequence, msg.log_time_ns, msg.publish_time_ns)
         st.written += 1
         st.bytes += len(msg.data)
-        if msg.schema_name == "rig_msgs/msg/WrenchSample" and len(msg.data) >= 24:
-            status, lost = tail.unpack_from(msg.data, len(msg.data) - 8)
+        if msg.schema_name != "rig_msgs/msg/WrenchSample" or len(msg.data) < 24:
+            st.observe(msg.sequence, msg.log_time_ns, msg.publish_time_ns)
+        else:
+            _rdt, counter, status, lost = WRENCH_TAIL.unpack_from(msg.data, len(msg.data) - 16)
+            st.observe(msg.sequence, msg.log_time_ns, msg.publish_time_ns, counter)
             if lost:
                 st.lost_before_samples += 1
                 st.lost_before_total += lost
@@ -701,6 +736,7 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
             )
             continue
         lag, drift = _clock(st, ch)
+        count_steps, count_fit, lost_total = _count_steps(st, ch)
         info.channels.append(
             ChannelSummary(
                 topic,
@@ -715,6 +751,9 @@ def _summarize_scanned(ep: Episode, info: EpisodeInfo) -> None:
                 time_steps_ns=_time_steps(st, ch),
                 stamp_lag_ns=lag,
                 clock_drift_ppm=drift,
+                count_steps_ns=count_steps,
+                count_fit=count_fit,
+                lost_before_total=lost_total,
             )
         )
         if is_bus and _is_wrench(ch) and st.missing:
@@ -826,12 +865,16 @@ def format_info(report: InfoReport) -> str:
                 if c.missing is not None:
                     extra += f", gaps {c.missing}"
                 if c.lost_before_samples:
-                    extra += f", sensor-lost samples {c.lost_before_samples}"
+                    total = c.lost_before_total or c.lost_before_samples
+                    extra += f", sensor-lost samples {total} (in {c.lost_before_samples} gap(s))"
                 if c.publishers and c.publishers > 1:
                     extra += f", {c.publishers} PUBLISHERS"
                 if c.time_steps_ns is not None:
                     lo, hi = (v / 1e6 for v in c.time_steps_ns)
                     extra += f", device time steps {lo:.2f}-{hi:.2f} ms"
+                    if c.count_steps_ns is not None and c.count_steps_ns != c.time_steps_ns:
+                        lo, hi = (v / 1e6 for v in c.count_steps_ns)
+                        extra += f" ({lo:.2f}-{hi:.2f} ms per sample count)"
                 if c.stamp_lag_ns is not None:
                     lo, hi = (v / 1e6 for v in c.stamp_lag_ns)
                     extra += f", stamp lag {lo:.2f}-{hi:.2f} ms"
@@ -857,9 +900,17 @@ def format_info(report: InfoReport) -> str:
     jumpy = [e for e in eps if any(c.time_jumps for c in e.channels)]
     if jumpy:
         lines.append(
-            "  device time stepped more than 3 mean periods between consecutive wrench samples (a jump of "
-            "the F/T node's clock mapping; with a polled sensor, its host times) in: "
-            + ", ".join(e.path.name for e in jumpy)
+            "  device time stepped more than 3 mean periods between consecutive wrench samples, more than "
+            "samples lost at the sensor explain (a jump of the F/T node's clock mapping; with a polled "
+            "sensor, its host times) in: " + ", ".join(e.path.name for e in jumpy)
+        )
+    lossy = [e for e in eps if any(c.lost_before_samples for c in e.channels)]
+    if lossy:
+        total = sum(c.lost_before_total or c.lost_before_samples or 0 for e in lossy for c in e.channels)
+        lines.append(
+            f"  {total} wrench sample(s) lost before they reached the F/T node (the sensor's sample counter "
+            "skips: lost at the sensor or on its UDP link; the device time steps over them, not a clock "
+            "jump) in: " + ", ".join(e.path.name for e in lossy)
         )
     ahead = [
         e for e in eps if any(c.stamp_lag_ns and c.stamp_lag_ns[0] < -STAMP_AHEAD_NS for c in e.channels)

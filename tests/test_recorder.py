@@ -212,6 +212,100 @@ def test_a_jump_of_the_device_time_is_flagged_and_shown(tmp_path: Path) -> None:
     assert "device time steps 0.14-40.14 ms" in format_info(info(tmp_path, verify=True))
 
 
+def _counted_wrench(env: int, counter: int, dev: int, lost: int = 0) -> bus.RawMessage:
+    """A wrench sample: envelope sequence ``env``, the sensor's counters at ``counter``, stamped ``dev``."""
+    sample = m.WrenchSample(m.Header(m.Time.from_ns(dev), "ft_sensor"), m.Wrench(), counter, counter, 0, lost)
+    return bus.RawMessage(
+        WRENCH_KEY, encode(sample), schema_of(m.WrenchSample).zenoh_schema, env, dev, dev + 40_000
+    )
+
+
+def test_rig_info_tells_samples_lost_at_the_sensor_from_a_clock_jump(tmp_path: Path) -> None:
+    """Issue 14: two episodes at 1 kHz whose envelope sequences have no gap. In the first the sensor's counter
+    skips 12 samples (lost on the UDP link before the F/T node) and the device time steps 13 ms with it: that
+    is sensor loss, not a clock jump. In the second the same loss, and later a 40 ms step with the counter
+    consecutive: a clock jump as well. rig info says which, from the index and when it reads every message."""
+    from rig.recording import format_info, info
+
+    t0 = 1_700_000_000_000_000_000
+
+    def episode(index: int, jump_at: int | None) -> None:
+        w = EpisodeWriter(tmp_path / episode_filename(index), {})
+        counter, dev = 100, t0
+        for env in range(1, 301):
+            lost = 12 if env == 101 else 0
+            counter += 1 + lost
+            dev += (1 + lost) * 1_000_000 + (40_000_000 if env == jump_at else 0)
+            w.write_raw(_counted_wrench(env, counter, dev, lost))
+        st = w.close().streams["/ft/wrench"]
+        assert (st.min_step_ns, st.max_step_ns)[1] >= 13_000_000 and st.device_time_jumps
+        assert st.clock_jumps == (jump_at is not None)
+        assert (st.min_count_step_ns, st.max_count_step_ns) == (
+            1_000_000,
+            41_000_000 if jump_at else 1_000_000,
+        )
+
+    episode(0, None)
+    episode(1, 200)
+    for verify in (False, True):
+        rep = info(tmp_path, verify=verify)
+        lossy, jumpy = (next(c for c in e.channels if c.topic == "/ft/wrench") for e in rep.episodes)
+        assert (lossy.lost_before_samples, lossy.lost_before_total) == (1, 12)
+        assert not lossy.time_jumps and jumpy.time_jumps
+        text = format_info(rep)
+        assert (
+            "sensor-lost samples 12 (in 1 gap(s)), device time steps 1.00-13.00 ms (1.00-1.00 ms per" in text
+        )
+        assert "device time steps 1.00-41.00 ms, stamp lag" in text, text  # per count: the same range
+        jump_line = next(line for line in text.splitlines() if "device time stepped" in line)
+        assert episode_filename(1) in jump_line and episode_filename(0) not in jump_line, jump_line
+        loss_line = next(
+            line for line in text.splitlines() if "lost before they reached the F/T node" in line
+        )
+        assert loss_line.startswith("  24 wrench sample(s)"), loss_line
+        assert episode_filename(0) in loss_line and episode_filename(1) in loss_line
+
+
+def test_datagrams_lost_from_the_sim_box_are_sensor_loss_in_rig_info(peers, tmp_path: Path) -> None:
+    """The simulated Net F/T box drops 15 consecutive records (rdt_sequence 301-315) on its way to the UDP
+    backend; the F/T node stamps the samples with its device clock and publishes them, the recorder writes
+    them. No envelope sequence is missing, the device time steps 16 ms over the hole, and rig info reports
+    15 sensor-lost samples and no clock jump."""
+    from drivers.ft.backends import NetFTUdpBackend
+    from drivers.ft.node import FTNode
+    from drivers.sim.netft_server import NetFTFaults, SimNetFTServer
+    from rig.recording import format_info, info
+
+    device, tool, keys = peers
+    server = SimNetFTServer(
+        lambda _t: np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]),
+        rate_hz=1000.0,
+        faults=NetFTFaults(drop=set(range(301, 316))),
+    )
+    backend = NetFTUdpBackend("127.0.0.1", rdt_port=server.rdt_port, http_port=server.http_port)
+    node = FTNode(device, keys, "ft", backend, rate_hz=1000.0)
+    key = keys.stream("ft", "wrench")
+    try:
+        with Recorder(tool, keys, tmp_path) as rec:
+            _matched(node.publishers["wrench"])
+            path = rec.start_episode(0)
+            node.start()
+            assert rec.wait_seen({key: 800}, 60.0), "the F/T node published fewer than 800 samples in 60 s"
+            node.close()
+            stats = rec.end_episode({key: node.publishers["wrench"].sequence})
+    finally:
+        node.close()
+        server.close()
+    st = stats.streams["/ft/wrench"]
+    assert st.missing == 0 and st.lost_before_total >= 15, (st.missing, st.lost_before_total)
+    assert st.max_step_ns >= 15_000_000 and st.device_time_jumps  # the hole, seen in the raw steps
+    assert not st.clock_jumps, (st.min_count_step_ns, st.max_count_step_ns)
+    (ch,) = [c for c in info(path).episodes[0].channels if c.topic == "/ft/wrench"]
+    assert not ch.time_jumps and ch.lost_before_total == st.lost_before_total
+    text = format_info(info(tmp_path))
+    assert "device time stepped" not in text and "lost before they reached the F/T node" in text, text
+
+
 def test_a_clean_stream_is_not_flagged(tmp_path: Path) -> None:
     w = EpisodeWriter(tmp_path / episode_filename(0), {})
     for seq in range(1, 101):
