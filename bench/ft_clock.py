@@ -26,7 +26,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
-from drivers.ft.node import DeviceClock  # noqa: E402
+from drivers.clock import DeviceClock  # noqa: E402
 
 
 class SlidingMinimum:

@@ -1,4 +1,4 @@
-"""The F/T device clock (``drivers.ft.node.DeviceClock``): stamps on the host clock from the sensor's sample
+"""The F/T device clock (``drivers.clock.DeviceClock``): stamps on the host clock from the sensor's sample
 counter that stay monotonic, never step by more than a sample period, ride out a busy host, and track a
 drifting clock; synthetic arrival patterns first, then the simulated Net F/T box with injected jitter and
 drift over loopback."""
@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.ft.node import DeviceClock
+from drivers.clock import DeviceClock
 
 RATE = 1000.0
 PERIOD = 1e9 / RATE
