@@ -62,7 +62,10 @@ class DeviceClock:
         self.resync_ns = resync_s * 1e9
         self.resync_hold_ns = int(resync_hold_s * 1e9)
         self._far_since: int | None = None  # host time since which the estimate trails by > resync_s
-        self._minima: deque[tuple[int, float]] = deque()  # (host time of the batch, batch least offset)
+        #: (host time of a batch, its least offset), increasing in both: a batch whose offset is not below a
+        #: later one's can never be the window's minimum again, so it is dropped (O(1) per batch on average,
+        #: which the arm node's one-reading batches at 1 kHz need).
+        self._minima: deque[tuple[int, float]] = deque()
         self._unwrapped: int | None = None
         self._last_raw: int | None = None
         self._last_stamp: int | None = None
@@ -126,10 +129,13 @@ class DeviceClock:
         device = (seq - base_seq).astype(np.float64) * self.period_ns  # device time since the base, ns
         offsets = (host - base_host).astype(np.float64) - device
         now = int(host[-1])
-        self._minima.append((now, float(offsets.min())))
+        least = float(offsets.min())
+        while self._minima and self._minima[-1][1] >= least:
+            self._minima.pop()
+        self._minima.append((now, least))
         while now - self._minima[0][0] > self.window_ns:
             self._minima.popleft()
-        target = min(o for _t, o in self._minima)
+        target = self._minima[0][1]  # the least offset of the window
         if self._offset is None:
             previous = new = target
             ramp = np.ones(len(seq))

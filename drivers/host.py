@@ -296,7 +296,9 @@ def _sim_arm(h: DeviceHost, name: str, dev: Any, sim: SimNode | None) -> DeviceN
     from drivers.arm.node import ArmNode
     from drivers.arm.sim import SimArmBackend
 
-    backend = SimArmBackend(h.world, stiffness=dev.impedance_translational)
+    backend = SimArmBackend(
+        h.world, stiffness=dev.impedance_translational, clock_error_ppm=dev.clock_error_ppm
+    )
     return ArmNode(h.session, h.keys, name, backend, h.cfg.safety, dev.state_rate_hz)
 
 

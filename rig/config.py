@@ -196,6 +196,9 @@ class SimArmConfig(_Device):
     state_rate_hz: float = Field(1000.0, gt=0, le=2000)
     #: Cartesian impedance (N/m) of the simulated arm, as the Panda's translational stiffness.
     impedance_translational: float = Field(2000.0, gt=0, le=10000)
+    #: How far the simulated arm's own clock (its robot time, as libfranka's) runs from the host's, in parts
+    #: per million (positive: fast); the arm node maps it to host time as it does a real arm's.
+    clock_error_ppm: float = Field(0.0, ge=-10000, le=10000)
     home: TransformConfig = Field(
         default_factory=lambda: TransformConfig(
             translation=[0.5, 0.0, 0.35], rpy=[3.141592653589793, 0.0, 0.0]

@@ -683,11 +683,17 @@ STAMP_AHEAD_NS = 2_000_000
 
 
 def _clock(st: StreamStats, ch: ChannelInfo) -> tuple[tuple[int, int] | None, float | None]:
-    """A wrench stream's stamp lag range and clock drift (None, None elsewhere or when not recorded: an
-    episode recorded before the recorder kept them has all-zero lags)."""
-    if not _is_wrench(ch) or not st.received or st.lag_fit[0] == 0:
+    """The stamp lag range and clock drift of a stream stamped by a device clock, the wrench's and the arm
+    state's (None, None elsewhere or when not recorded: an episode recorded before the recorder kept them
+    has all-zero lags)."""
+    if ch.schema_name not in DEVICE_CLOCK_SCHEMAS or not st.received or st.lag_fit[0] == 0:
         return None, None
     return (st.min_lag_ns, st.max_lag_ns), st.clock_drift_ppm
+
+
+#: Streams stamped with a device clock mapped to the host's (``drivers.clock.DeviceClock``): the F/T
+#: samples (the Net F/T's ``ft_sequence``) and the arm states (libfranka's robot time).
+DEVICE_CLOCK_SCHEMAS = ("rig_msgs/msg/WrenchSample", "rig_msgs/msg/ArmState")
 
 
 def _is_wrench(ch: ChannelInfo) -> bool:
@@ -917,8 +923,8 @@ def format_info(report: InfoReport) -> str:
     ]
     if ahead:
         lines.append(
-            f"  wrench samples stamped more than {STAMP_AHEAD_NS / 1e6:g} ms after they reached the recorder "
-            "(the F/T node's device clock ran ahead of the host's; a stepped host clock?) in: "
+            f"  wrench samples or arm states stamped more than {STAMP_AHEAD_NS / 1e6:g} ms after they "
+            "reached the recorder (a device clock mapping ran ahead of the host's: a stepped clock?) in: "
             + ", ".join(e.path.name for e in ahead)
         )
     thin = [e for e in eps if e.underfilled_steps]

@@ -870,11 +870,22 @@ def test_rig_info_shows_stamp_lag_and_clock_drift(tmp_path: Path) -> None:
 
     episode(0, lambda seq: 100_000 + seq * 300)  # 0.3 us more lag per 1 ms sample: 300 ppm
     episode(1, lambda seq: -5_000_000)
+    # the arm's states, stamped by its own clock mapped to the host's (issue 14), get the same report
+    w = EpisodeWriter(tmp_path / episode_filename(2), {})
+    for seq in range(1, 3001):
+        dev = 1_700_000_000_000_000_000 + seq * 1_000_000
+        w.write_raw(raw_of(m.ArmState(), "rig/t/arm/state", seq, dev, dev + 200_000 - seq * 100))
+    w.close()
+    for verify in (False, True):
+        (arm,) = [c for c in info(tmp_path, verify=verify).episodes[2].channels if c.topic == "/arm/state"]
+        assert arm.stamp_lag_ns == (-100_000, 199_900) and arm.clock_drift_ppm is not None
+        assert abs(arm.clock_drift_ppm + 100) < 1
     rep = info(tmp_path)
     (drifting,) = [c for c in rep.episodes[0].channels if c.topic == "/ft/wrench"]
     assert drifting.stamp_lag_ns == (100_300, 1_000_000)
     assert drifting.clock_drift_ppm is not None and abs(drifting.clock_drift_ppm - 300) < 1
     text = format_info(rep)
     assert "stamp lag 0.10-1.00 ms, clock drift +300 ppm" in text, text
+    assert "stamp lag -0.10-0.20 ms, clock drift -100 ppm" in text, text  # the arm states
     assert "stamped more than 2 ms after they reached the recorder" in text and episode_filename(1) in text
     assert "stamp lag 0.10-1.00 ms, clock drift +300 ppm" in format_info(info(tmp_path, verify=True))

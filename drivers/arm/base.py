@@ -13,7 +13,12 @@ from drivers.base import Backend
 
 @dataclass(frozen=True)
 class ArmReading:
-    """The arm at one instant. ``T_base_wrist`` is the flange pose (libfranka ``O_T_EE``)."""
+    """The arm at one instant. ``T_base_wrist`` is the flange pose (libfranka ``O_T_EE``).
+
+    ``time_ns``: when the host read it (``time.time_ns``); the arm node's state stream replaces it with the
+    device time mapped to the host clock where the backend gives ``robot_time_ms``, the arm's own clock
+    (libfranka ``RobotState.time``, ms; None when the backend has none, or the reading is not fresh).
+    """
 
     T_base_wrist: np.ndarray
     q: np.ndarray = field(default_factory=lambda: np.zeros(7))
@@ -22,6 +27,7 @@ class ArmReading:
     moving: bool = False
     error: str = ""
     time_ns: int = 0
+    robot_time_ms: int | None = None
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,19 @@ def errors_text(errors: Any) -> str:
     return "" if text in ("", "[]") else text
 
 
+def robot_time_ms(state: Any) -> int | None:
+    """libfranka's ``RobotState.time`` (the robot's clock, a ``franka::Duration``) in ms, or None when the
+    binding does not expose it (``to_msec`` in panda-py, ``to_sec`` in franky)."""
+    t = getattr(state, "time", None)
+    if t is None:
+        return None
+    for name, scale in (("to_msec", 1.0), ("toMSec", 1.0), ("to_sec", 1000.0), ("toSec", 1000.0)):
+        fn = getattr(t, name, None)
+        if callable(fn):
+            return round(float(fn()) * scale)
+    return None
+
+
 def flat_message(err: BaseException) -> str:
     """An SDK exception's message on one line (libfranka appends lines such as the command success rate)."""
     return "; ".join(line.strip() for line in str(err).splitlines() if line.strip()) or type(err).__name__
@@ -138,6 +151,7 @@ class FrankaBackend(ArmBackend):
             self._moving,
             error,
             time.time_ns(),
+            robot_time_ms(st),
         )
         self._last = reading
         return reading

@@ -14,6 +14,7 @@ refused with the holder's description.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ import zenoh
 from drivers.arm.base import ArmBackend, ArmReading
 from drivers.arm.guard import GUARD_PREFIX, ArmGuard, GuardTrip
 from drivers.base import DeviceNode
+from drivers.clock import DeviceClock
 from rig import bus
 from rig import messages as m
 from rig.config import SafetyConfig
@@ -86,6 +88,10 @@ class ArmNode(DeviceNode):
         self.last_guard_message = ""
         self._moving = threading.Event()
         self._guard_busy = threading.Event()
+        #: The arm's own clock (``ArmReading.robot_time_ms``, 1 ms ticks) on the host clock: the stamps of
+        #: the state stream (:meth:`device_timed`).
+        self.clock = DeviceClock(1000.0)
+        self._last_stamp_ns = 0
 
     def attach_guard(self, guard: ArmGuard) -> None:
         """Enforce ``guard``'s limits on every motion; a trip aborts the motion from the guard's thread."""
@@ -331,11 +337,25 @@ class ArmNode(DeviceNode):
             return bus.reply(req.request_id, "ERROR", f"still in error: {reading.error}")
         return bus.reply(req.request_id, "OK", "recovered", pose=m.Pose.from_matrix(reading.T_base_wrist))
 
+    def device_timed(self, reading: ArmReading) -> ArmReading:
+        """``reading`` with ``time_ns`` the arm's own clock (``robot_time_ms``) mapped to the host clock by
+        :attr:`clock` (no jumps; it tracks a drifting arm clock), kept after the stamp before. A reading
+        without robot time (a backend without one, or a lost connection) keeps its host read time, but never
+        runs before the stamp before. Call it from one thread, in reading order (the state loop)."""
+        if reading.robot_time_ms is not None:
+            ms = np.array([reading.robot_time_ms & 0xFFFFFFFF], dtype=np.uint32)
+            stamp = int(self.clock.stamps(ms, np.array([reading.time_ns], dtype=np.int64))[0])
+        else:
+            stamp = reading.time_ns
+        stamp = max(stamp, self._last_stamp_ns + 1)
+        self._last_stamp_ns = stamp
+        return dataclasses.replace(reading, time_ns=stamp)
+
     def _run(self) -> None:
         pub = self.publishers["state"]
         next_t = time.monotonic()
         while not self.stopping.is_set():
-            reading = self.arm.read_state()
+            reading = self.device_timed(self.arm.read_state())
             if self.guard is not None:
                 self.guard.on_state(reading.T_base_wrist, reading.time_ns)
             pub.publish(state_message(reading, self.device), reading.time_ns or None)

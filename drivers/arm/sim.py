@@ -13,6 +13,8 @@ joint model: ``q`` and ``dq`` are zeros; the external wrench estimate is the wor
 
 from __future__ import annotations
 
+import math
+import random
 import threading
 import time
 
@@ -39,8 +41,31 @@ class SimArmBackend(ArmBackend):
     #: per step in contact: the wrist jumps between steps, so its measured speed is no sign of a fault.
     measured_speed_is_physical = False
 
-    def __init__(self, world: SimWorldHost, step_s: float = 0.002, stiffness: float = 2000.0) -> None:
+    def __init__(
+        self,
+        world: SimWorldHost,
+        step_s: float = 0.002,
+        stiffness: float = 2000.0,
+        *,
+        clock_error_ppm: float = 0.0,
+        state_jitter_s: float = 0.0,
+        seed: int = 0,
+    ) -> None:
         super().__init__()
+        if not (math.isfinite(clock_error_ppm) and abs(clock_error_ppm) <= 10_000):
+            raise ValueError(f"clock_error_ppm must be within +-10000, got {clock_error_ppm}")
+        if not (math.isfinite(state_jitter_s) and 0.0 <= state_jitter_s <= 1.0):
+            raise ValueError(f"state_jitter_s must be within 0..1 s, got {state_jitter_s}")
+        #: How far the arm's own clock (``robot_time_ms``, as libfranka's ``RobotState.time``) runs from the
+        #: host's (parts per million; positive: fast), to test the device-clock mapping.
+        self.clock_error_ppm = float(clock_error_ppm)
+        #: Each reading reaches the host a random 0..``state_jitter_s`` s after the arm stamped it (its
+        #: ``robot_time_ms`` is that much older than ``time_ns``), as a real arm's state over a busy link.
+        self.state_jitter_s = float(state_jitter_s)
+        self._rng = random.Random(seed)
+        self._clock_lock = threading.Lock()
+        self._last_robot_ms = 0
+        self._clock_origin_ns = time.monotonic_ns()
         self.world = world
         self.step_s = step_s
         self.stiffness = stiffness
@@ -56,15 +81,31 @@ class SimArmBackend(ArmBackend):
     def _close(self) -> None:
         self._stop.set()
 
+    def robot_time_ms(self, age_s: float = 0.0) -> int:
+        """The sim arm's own clock ``age_s`` ago, ms since it was made (libfranka's ``RobotState.time``),
+        running ``clock_error_ppm`` fast."""
+        elapsed = time.monotonic_ns() - self._clock_origin_ns - int(age_s * 1e9)
+        return max(0, int(elapsed * (1.0 + self.clock_error_ppm * 1e-6)) // 1_000_000)
+
     def read_state(self) -> ArmReading:
         self.require_connected()
+        robot_ms = self._delivered_robot_time_ms()  # the arm stamps its state before the host reads it
         return ArmReading(
             self.world.pose,
             external_wrench=self.world.external_wrench_base(),
             moving=self._moving,
             error=self._error,
             time_ns=time.time_ns(),
+            robot_time_ms=robot_ms,
         )
+
+    def _delivered_robot_time_ms(self) -> int:
+        """The robot time of the state this reading delivers: up to ``state_jitter_s`` old, never older
+        than the one delivered before (states arrive in order)."""
+        age = self._rng.uniform(0.0, self.state_jitter_s) if self.state_jitter_s else 0.0
+        with self._clock_lock:
+            self._last_robot_ms = max(self._last_robot_ms, self.robot_time_ms(age))
+            return self._last_robot_ms
 
     def move_to(self, T_target, max_speed, max_angular_speed, abort, timeout_s) -> MotionResult:
         self.require_connected()
