@@ -114,6 +114,60 @@ class DeviceClock:
             out[a:b] = self._segment(seq[a:b], host[a:b])
         return out
 
+    def stamp(self, sequence: int, host_ns: int) -> int:
+        """:meth:`stamps` of a batch of one (the arm's state loop, 1 kHz): the same arithmetic in plain
+        Python, ~10x cheaper than the array path for one sample."""
+        raw = int(sequence) & 0xFFFFFFFF
+        if self._last_raw is None:
+            restart, seq = True, raw
+        else:
+            d = (raw - self._last_raw) & 0xFFFFFFFF
+            restart = d > 0x7FFFFFFF or d > 10 * 1e9 / self.period_ns
+            seq = raw if restart else self._unwrapped + d  # type: ignore[operator]
+        self._unwrapped, self._last_raw = seq, raw
+        if restart:
+            self._restart()
+        host = int(host_ns)
+        if self._base is None:
+            self._base = (seq, host)
+        base_seq, base_host = self._base
+        device = float(seq - base_seq) * self.period_ns
+        least = float(host - base_host) - device
+        while self._minima and self._minima[-1][1] >= least:
+            self._minima.pop()
+        self._minima.append((host, least))
+        while host - self._minima[0][0] > self.window_ns:
+            self._minima.popleft()
+        target = self._minima[0][1]
+        if self._offset is None:
+            previous = new = target
+            ramp = 1.0
+        else:
+            previous = self._offset
+            elapsed = float(seq - self._last_seq) * self.period_ns
+            far = target - previous > self.resync_ns
+            if not far:
+                self._far_since = None
+            elif self._far_since is None:
+                self._far_since = host
+            if far and host - self._far_since >= self.resync_hold_ns:  # type: ignore[operator]
+                self.resyncs += 1
+                self._far_since = None
+                new = target
+            else:
+                lo, hi = previous - self.catch_up * elapsed, previous + self.max_drift * elapsed
+                new = min(max(target, lo), hi)
+            span = max(1, seq - self._last_seq)
+            ramp = min(max((seq - self._last_seq) / span, 0.0), 1.0)
+        self._offset = new
+        self._last_seq = seq
+        self.offset_error_ns = target - new
+        out = base_host + int(np.round(device + previous + (new - previous) * ramp))
+        if self._last_stamp is not None:
+            out = max(out, self._last_stamp + 1)
+        self._last_stamp = out
+        return out
+
     def _restart(self) -> None:
         if self._offset is not None:
             self.resyncs += 1

@@ -343,8 +343,7 @@ class ArmNode(DeviceNode):
         without robot time (a backend without one, or a lost connection) keeps its host read time, but never
         runs before the stamp before. Call it from one thread, in reading order (the state loop)."""
         if reading.robot_time_ms is not None:
-            ms = np.array([reading.robot_time_ms & 0xFFFFFFFF], dtype=np.uint32)
-            stamp = int(self.clock.stamps(ms, np.array([reading.time_ns], dtype=np.int64))[0])
+            stamp = self.clock.stamp(reading.robot_time_ms, reading.time_ns)
         else:
             stamp = reading.time_ns
         stamp = max(stamp, self._last_stamp_ns + 1)

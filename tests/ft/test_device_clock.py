@@ -189,3 +189,22 @@ def test_the_sim_box_under_jitter_and_drift(ppm: float) -> None:
     error = (stamp - true)[len(seq) // 3 :]
     assert error.min() > -2e6 and error.max() < 10e6, (error.min() / 1e6, error.max() / 1e6)
     assert (arrive - stamp)[len(seq) // 3 :].min() > -2e6  # never stamped well after it arrived
+
+
+def test_one_sample_path_gives_the_array_paths_stamps() -> None:
+    """``DeviceClock.stamp`` (the arm's one reading at a time) is ``stamps`` of a batch of one: through a
+    counter wrap, drift and jitter, a host clock step, a new stream and a reordered pair."""
+    rng = np.random.default_rng(0)
+    n = 30000
+    seq = np.arange(n, dtype=np.int64) + 0xFFFFFFFF - 15000  # wraps at 15000
+    seq[20000:] = np.arange(n - 20000) + 5  # a new stream
+    seq[25000], seq[25001] = seq[25001], seq[25000]
+    host = (np.arange(n) * 1e6 * (1 + 300e-6)).astype(np.int64) + rng.integers(0, 8_000_000, n) + 10**12
+    host[12000:] += 2_000_000_000  # the host clock stepped forward by 2 s
+    host = np.maximum.accumulate(host)
+    arr, one = DeviceClock(1000.0), DeviceClock(1000.0)
+    pairs = list(zip((seq & 0xFFFFFFFF).tolist(), host.tolist(), strict=True))
+    a = [int(arr.stamps(np.array([q], dtype=np.uint32), np.array([h]))[0]) for q, h in pairs]
+    b = [one.stamp(q, h) for q, h in pairs]
+    assert a == b
+    assert arr.resyncs == one.resyncs == 2 and arr.offset_error_ns == one.offset_error_ns
