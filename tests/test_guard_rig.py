@@ -8,7 +8,8 @@ a child (``COMMANDER`` below) that claims the rig and starts a downward move. Th
   the quasi-static model does not have): the arm host's guard stops and retracts the arm;
 * the same with its link cut (it talks to the device host through a TCP proxy that stops forwarding, so
   nothing closes: a cable pulled);
-* it is killed mid-move: its liveliness token ends and the arm stops.
+* it is killed mid-move: its liveliness token ends and the arm stops;
+* the arm moves faster than it was told (a sim arm test fault): the guard's speed check stops it.
 """
 
 from __future__ import annotations
@@ -238,6 +239,45 @@ def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
         reply = client.move_to(T, 0.02, 0.5, timeout_s=30.0)
         assert not reply.ok and reply.message.startswith(GUARD_PREFIX), reply.message
         assert "the F/T stream on the arm's host is" in reply.message and "retract" not in reply.message
+        client.close()
+    finally:
+        session.close()
+
+
+def test_an_arm_faster_than_it_was_told_is_stopped_and_retracted(rig) -> None:
+    """A backend that does not honour the speed it was given (the sim arm's test fault: 3x, so a 15 cm/s
+    move runs at 45 cm/s, over 1.5 x safety.max_speed_m_s + 2 cm/s = 39.5 cm/s): the arm host's guard
+    measures the wrist speed over 50 ms, stops the motion before its target and retracts. The sim arm's
+    measured speed is physical in free space, where this move goes (sideways, 30 cm)."""
+    from rig.client import RigClient
+
+    host, cfg_path, port = rig
+    arm = arm_of(host)
+    arm.arm.speed_fault = 3.0
+    arm.guard.check_speed = True  # off for the sim arm by default: its contact solver steps the wrist
+    cfg = load_config(cfg_path)
+    session = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        client = RigClient(session, cfg)
+        watcher = bus.AliveWatcher(session, client.keys)
+        watcher.wait_for(["arm", "ft"], 30)
+        watcher.close()
+        T = client.pose()
+        y0, z0 = float(T[1, 3]), float(T[2, 3])
+        T[1, 3] += 0.30
+        reply = client.move_to(T, 0.15, 0.5, timeout_s=30.0)
+        assert not reply.ok and reply.message.startswith(GUARD_PREFIX), reply.message
+        assert "the wrist moved at" in reply.message and "retracted 0.050 m up" in reply.message
+        trips = arm.guard.trips
+        assert trips and trips[-1].kind == "speed", trips
+        y, z = float(host.world.pose[1, 3]), float(host.world.pose[2, 3])
+        assert y0 + 0.01 < y < y0 + 0.29, (y0, y)  # stopped on the way
+        assert abs(z - (z0 + 0.05)) < 1e-3, (z0, z)  # and retracted 5 cm up
+        # the same move as told (the fault gone) is not stopped
+        arm.arm.speed_fault = 1.0
+        T2 = client.pose()
+        T2[1, 3] -= 0.05
+        assert client.move_to(T2, 0.15, 0.5, timeout_s=30.0).ok
         client.close()
     finally:
         session.close()

@@ -63,6 +63,10 @@ class SimArmBackend(ArmBackend):
         #: ``robot_time_ms`` is that much older than ``time_ns``), as a real arm's state over a busy link.
         self.state_jitter_s = float(state_jitter_s)
         self._rng = random.Random(seed)
+        #: A test fault: the arm moves this many times faster than it was told (a backend that does not
+        #: honour the speed it was given, what the arm host's guard checks the measured speed against); 1 =
+        #: as told.
+        self.speed_fault = 1.0
         self._clock_lock = threading.Lock()
         self._last_robot_ms = 0
         self._clock_origin_ns = time.monotonic_ns()
@@ -114,7 +118,9 @@ class SimArmBackend(ArmBackend):
             T0 = self._commanded if self._commanded is not None else self.world.pose
             dist = float(np.linalg.norm(T_target[:3, 3] - T0[:3, 3]))
             angle = float(np.linalg.norm(matrix_to_rotvec(T_target[:3, :3] @ T0[:3, :3].T)))
-            duration = max(dist / max_speed, angle / max_angular_speed, self.step_s)
+            if not (math.isfinite(self.speed_fault) and self.speed_fault > 0):
+                raise ValueError(f"speed_fault must be a finite factor > 0, got {self.speed_fault!r}")
+            duration = max(dist / max_speed, angle / max_angular_speed, self.step_s) / self.speed_fault
             if duration > timeout_s:
                 return MotionResult(
                     "timeout",
