@@ -132,16 +132,27 @@ class DeviceClock:
             self._base = (seq, host)
         base_seq, base_host = self._base
         device = float(seq - base_seq) * self.period_ns
-        least = float(host - base_host) - device
+        last_seq = self._last_seq
+        previous, new = self._follow(seq, host, float(host - base_host) - device)
+        ramp = min(max((seq - last_seq) / max(1, seq - last_seq), 0.0), 1.0)  # irrelevant if previous == new
+        out = base_host + int(np.round(device + previous + (new - previous) * ramp))
+        if self._last_stamp is not None:
+            out = max(out, self._last_stamp + 1)
+        self._last_stamp = out
+        return out
+
+    def _follow(self, seq: int, now: int, least: float) -> tuple[float, float]:
+        """One batch's step of the estimate (the class doc): ``least``, the batch's least raw offset, joins
+        the window; returns the offset before and after (equal for the first batch of a stream). ``seq``:
+        the batch's last count, received at ``now``."""
         while self._minima and self._minima[-1][1] >= least:
             self._minima.pop()
-        self._minima.append((host, least))
-        while host - self._minima[0][0] > self.window_ns:
+        self._minima.append((now, least))
+        while now - self._minima[0][0] > self.window_ns:
             self._minima.popleft()
-        target = self._minima[0][1]
+        target = self._minima[0][1]  # the least offset of the window
         if self._offset is None:
             previous = new = target
-            ramp = 1.0
         else:
             previous = self._offset
             elapsed = float(seq - self._last_seq) * self.period_ns
@@ -149,24 +160,18 @@ class DeviceClock:
             if not far:
                 self._far_since = None
             elif self._far_since is None:
-                self._far_since = host
-            if far and host - self._far_since >= self.resync_hold_ns:  # type: ignore[operator]
+                self._far_since = now
+            if far and now - self._far_since >= self.resync_hold_ns:  # type: ignore[operator]
                 self.resyncs += 1
                 self._far_since = None
                 new = target
             else:
                 lo, hi = previous - self.catch_up * elapsed, previous + self.max_drift * elapsed
                 new = min(max(target, lo), hi)
-            span = max(1, seq - self._last_seq)
-            ramp = min(max((seq - self._last_seq) / span, 0.0), 1.0)
         self._offset = new
         self._last_seq = seq
         self.offset_error_ns = target - new
-        out = base_host + int(np.round(device + previous + (new - previous) * ramp))
-        if self._last_stamp is not None:
-            out = max(out, self._last_stamp + 1)
-        self._last_stamp = out
-        return out
+        return previous, new
 
     def _restart(self) -> None:
         if self._offset is not None:
@@ -182,37 +187,10 @@ class DeviceClock:
         base_seq, base_host = self._base
         device = (seq - base_seq).astype(np.float64) * self.period_ns  # device time since the base, ns
         offsets = (host - base_host).astype(np.float64) - device
-        now = int(host[-1])
-        least = float(offsets.min())
-        while self._minima and self._minima[-1][1] >= least:
-            self._minima.pop()
-        self._minima.append((now, least))
-        while now - self._minima[0][0] > self.window_ns:
-            self._minima.popleft()
-        target = self._minima[0][1]  # the least offset of the window
-        if self._offset is None:
-            previous = new = target
-            ramp = np.ones(len(seq))
-        else:
-            previous = self._offset
-            elapsed = float(seq[-1] - self._last_seq) * self.period_ns
-            far = target - previous > self.resync_ns
-            if not far:
-                self._far_since = None
-            elif self._far_since is None:
-                self._far_since = now
-            if far and now - self._far_since >= self.resync_hold_ns:  # type: ignore[operator]
-                self.resyncs += 1
-                self._far_since = None
-                new = target
-            else:
-                lo, hi = previous - self.catch_up * elapsed, previous + self.max_drift * elapsed
-                new = min(max(target, lo), hi)
-            span = max(1, int(seq[-1] - self._last_seq))
-            ramp = np.clip((seq - self._last_seq) / span, 0.0, 1.0)
-        self._offset = new
-        self._last_seq = int(seq[-1])
-        self.offset_error_ns = target - new
+        last_seq = self._last_seq
+        previous, new = self._follow(int(seq[-1]), int(host[-1]), float(offsets.min()))
+        span = max(1, int(seq[-1] - last_seq))
+        ramp = np.clip((seq - last_seq) / span, 0.0, 1.0)  # each sample's share of the step (none if first)
         out = base_host + np.round(device + previous + (new - previous) * ramp).astype(np.int64)
         if self._last_stamp is not None:  # a repeated or reordered counter: never let time run backwards
             out = np.maximum(out, self._last_stamp + 1 + np.arange(len(out)))
