@@ -24,6 +24,7 @@ import textwrap
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -167,6 +168,24 @@ def wait_motion_done(arm, timeout: float = 60.0) -> None:
     arm._motion_lock.release()
 
 
+@contextlib.contextmanager
+def connected_client(cfg_path: Path, port: int) -> Iterator[Any]:
+    """A ``RigClient`` of this process on the device host, once the arm and the F/T are up."""
+    from rig.client import RigClient
+
+    cfg = load_config(cfg_path)
+    session = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        client = RigClient(session, cfg)
+        watcher = bus.AliveWatcher(session, client.keys)
+        watcher.wait_for(["arm", "ft"], 30)
+        watcher.close()
+        yield client
+        client.close()
+    finally:
+        session.close()
+
+
 def stopped(pid: int) -> bool:
     return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1].startswith("T")
 
@@ -222,16 +241,8 @@ def test_a_commander_killed_mid_move_stops_the_arm(rig) -> None:
 def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
     """The F/T box goes silent for 3 s during a move: older than safety.ft_max_age_s (1 s), so the arm host
     stops the motion (no retract: nothing was violated, the force is just unknown) and says why."""
-    from rig.client import RigClient
-
     host, cfg_path, port = rig
-    cfg = load_config(cfg_path)
-    session = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{port}"])
-    try:
-        client = RigClient(session, cfg)
-        watcher = bus.AliveWatcher(session, client.keys)
-        watcher.wait_for(["arm", "ft"], 30)
-        watcher.close()
+    with connected_client(cfg_path, port) as client:
         (server,) = host.sim_ft_servers.values()
         T = client.pose()
         T[2, 3] -= 0.06  # 3 s at 2 cm/s
@@ -239,9 +250,6 @@ def test_a_stalled_ft_stream_stops_the_motion(rig, tmp_path: Path) -> None:
         reply = client.move_to(T, 0.02, 0.5, timeout_s=30.0)
         assert not reply.ok and reply.message.startswith(GUARD_PREFIX), reply.message
         assert "the F/T stream on the arm's host is" in reply.message and "retract" not in reply.message
-        client.close()
-    finally:
-        session.close()
 
 
 def test_an_arm_faster_than_it_was_told_is_stopped_and_retracted(rig) -> None:
@@ -249,19 +257,11 @@ def test_an_arm_faster_than_it_was_told_is_stopped_and_retracted(rig) -> None:
     move runs at 45 cm/s, over 1.5 x safety.max_speed_m_s + 2 cm/s = 39.5 cm/s): the arm host's guard
     measures the wrist speed over 50 ms, stops the motion before its target and retracts. The sim arm's
     measured speed is physical in free space, where this move goes (sideways, 30 cm)."""
-    from rig.client import RigClient
-
     host, cfg_path, port = rig
     arm = arm_of(host)
     arm.arm.speed_fault = 3.0
     arm.guard.check_speed = True  # off for the sim arm by default: its contact solver steps the wrist
-    cfg = load_config(cfg_path)
-    session = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{port}"])
-    try:
-        client = RigClient(session, cfg)
-        watcher = bus.AliveWatcher(session, client.keys)
-        watcher.wait_for(["arm", "ft"], 30)
-        watcher.close()
+    with connected_client(cfg_path, port) as client:
         T = client.pose()
         y0, z0 = float(T[1, 3]), float(T[2, 3])
         T[1, 3] += 0.30
@@ -278,9 +278,6 @@ def test_an_arm_faster_than_it_was_told_is_stopped_and_retracted(rig) -> None:
         T2 = client.pose()
         T2[1, 3] -= 0.05
         assert client.move_to(T2, 0.15, 0.5, timeout_s=30.0).ok
-        client.close()
-    finally:
-        session.close()
 
 
 def test_an_arm_without_a_local_ft_sensor_is_refused_every_move(tmp_path: Path) -> None:
