@@ -932,7 +932,6 @@ class RefineEngine:
             tree, nom = self.tree, self.nominal
             near = None if tree is None or nom is None else _NearestNominal(tree, nom, on)
             groups = [(rows, train)] if frozen is None else [(rows, True), (frozen, False)]
-            got_all = torch.zeros(n, device=dev) if frozen is not None else None
             for sel, trains in groups:
                 if sel is not None and sel.numel() == 0:
                     continue
@@ -940,9 +939,7 @@ class RefineEngine:
                 got, terms = self._pass(
                     ca, f, p, x, on.shape[0], nrm, target, need_g, trains, near, sel, adam
                 )
-                if got_all is not None:
-                    got_all[sel] = got
-                else:
+                if frozen is None:
                     history.append(got)
                 if sel is None:
                     loss_vec, last_terms = got.clone(), terms  # history keeps its own epoch's
@@ -950,8 +947,8 @@ class RefineEngine:
                     loss_vec[sel] = got
                     for k_, v_ in terms.items():
                         last_terms.setdefault(k_, torch.zeros(n, device=dev))[sel] = v_
-            if got_all is not None:
-                history.append(got_all)
+            if frozen is not None:  # the refined and the evaluated rows together are every particle
+                history.append(loss_vec.clone())
             if not train:
                 break
         self.calls += 1
