@@ -158,7 +158,7 @@ def test_a_device_host_names_itself_and_refuses_to_run_the_rigs_devices_twice(tm
 
 PUBLISHER = textwrap.dedent(
     """
-    import sys, time
+    import sys, threading, time
     from rig import bus, messages as m
     from rig.config import parse_config
     from tests.support import minimal_raw_config
@@ -168,10 +168,13 @@ PUBLISHER = textwrap.dedent(
     deadline = time.monotonic() + 30
     while not pub._pub.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.01)
-    for _ in range(50):
-        pub.publish(m.WrenchSample())
     print(pub.source, flush=True)
-    sys.stdin.read()  # keep the session until the test is done
+    # publish until the test has seen this publisher (a stream goes with DROP: on a loaded machine the first
+    # samples on a new link may be dropped, so a fixed burst of them might never arrive)
+    done = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+    while not done.wait(0.005):
+        pub.publish(m.WrenchSample())
     """
 )
 
@@ -199,7 +202,7 @@ def test_the_recorder_flags_a_second_publisher_on_a_stream(peers, rig_config, tm
         try:
             other = proc.stdout.readline().strip()  # type: ignore[union-attr]
             assert rec.wait_seen({ft.key: 50}, 10)
-            for _ in range(200):  # the writer notices within its snapshot interval
+            for _ in range(400):  # the writer notices within its snapshot interval
                 if rec.live().multiple_publishers:
                     break
                 threading.Event().wait(0.05)

@@ -24,9 +24,10 @@ from rig.config import load_config, repo_configs_dir
 TICK_NS = 1_000_000  # robot time counts milliseconds
 JITTER_S = 0.003  # each state reaches the host 0..3 ms after the arm stamped it
 MIN_STATES = 1000  # states received before the run ends (a loaded machine reads slower than 1 kHz)
+SETTLE_NS = 3_000_000_000  # the clock's 2 s window, filled and aged out once, and 1 s more
 
 
-@pytest.mark.parametrize(("ppm", "seconds"), [(2000.0, 4.0), (-800.0, 6.0)])
+@pytest.mark.parametrize(("ppm", "seconds"), [(2000.0, 5.0), (-800.0, 8.0)])
 def test_arm_state_stamps_follow_a_drifting_sim_arm_clock(peers, ppm: float, seconds: float) -> None:
     device, tool, keys = peers
     cfg = load_config(repo_configs_dir() / "sim.yaml")
@@ -89,11 +90,17 @@ def test_arm_state_stamps_follow_a_drifting_sim_arm_clock(peers, ppm: float, sec
         error[late].max() / 1e6,
     )
     naive = stamp[0] + (robot_ms - robot_ms[0]) * TICK_NS - tick_at
-    q2 = (host >= host[0] + (host[-1] - host[0]) // 4) & ~late
-    q4 = host >= host[0] + 3 * (host[-1] - host[0]) // 4
-    growth = abs(error[q4].mean() - error[q2].mean())
-    naive_growth = abs(naive[q4].mean() - naive[q2].mean())
-    expected = abs(ppm) * 1e-6 * (host[-1] - host[0]) / 2
+    # "does not grow" is judged once the estimate has settled: until the first 2 s window has aged out, a slow
+    # clock's estimate still holds that window's least offset, so its error falls at ppm for 2-3 s (by up to
+    # 2.4 ms at -800 ppm, depending on how late the first readings came); then compare the first and last
+    # thirds of what follows
+    settled = host >= host[0] + SETTLE_NS
+    t0, span = host[settled][0], host[-1] - host[settled][0]
+    first = settled & (host < t0 + span // 3)
+    last = host >= t0 + 2 * span // 3
+    growth = abs(error[last].mean() - error[first].mean())
+    naive_growth = abs(naive[last].mean() - naive[first].mean())
+    expected = abs(ppm) * 1e-6 * (host[last].mean() - host[first].mean())
     assert growth < 0.5e6 and naive_growth > 0.6 * expected, (growth / 1e6, naive_growth / 1e6)
 
 
