@@ -127,10 +127,16 @@ Measured on the synthetic paddles (tiny preset, 30 stage-2 epochs, free-space su
 (``RefineConfig.weights``). A run's weights are stored in its checkpoint (``train_config``), so runs
 written before keep theirs."""
 
-CPU_MIN_CORRECTION = 3e4
-"""lambda_5 of the ``cpu`` preset's stage 2: with its contact latents trained at 20x the rate (see the
-preset), 3e4 kept D from drifting where no scan looked (the handle and the blade's back face) and improved
-every tool's estimate over 3e3 (measurements beside the preset)."""
+CPU_MIN_CORRECTION = 3e5
+"""lambda_5 of the ``cpu`` preset's stage 2. The partial clouds of the sim scanner cover about 14 % of a
+tool's true surface; on the rest only the minimum correction holds D, and the trained D drifts there (by
+about 0.04 normalized units on the handle's unscanned back, against 0.001-0.003 on the scanned face), which
+decided every run's estimate and made the ordering of VIRDO++ and w/o c_t a matter of the seed. Measured on
+the standard fidelity dataset (seed 1, its object module, 12 stage-2 epochs; validation and test
+trajectories, 128-grid Chamfer x1e3 of the filter's estimate): 3e4 0.43, 3e5 0.14 (rigid body 1.2); the
+residual |SDF| on the unscanned part 12e-3 -> 5e-3, on the scanned part 1.2e-3 -> 1.6e-3. The write-up is
+``docs/results/fidelity.md`` ("What limits VIRDO++ against w/o c_t"). Before: 3e3 -> 3e4 on the small set
+(measurements beside the preset)."""
 
 
 @dataclass(frozen=True)
