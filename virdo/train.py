@@ -129,14 +129,15 @@ written before keep theirs."""
 
 CPU_MIN_CORRECTION = 3e5
 """lambda_5 of the ``cpu`` preset's stage 2. The partial clouds of the sim scanner cover about 14 % of a
-tool's true surface; on the rest only the minimum correction holds D, and the trained D drifts there (by
-about 0.04 normalized units on the handle's unscanned back, against 0.001-0.003 on the scanned face), which
-decided every run's estimate and made the ordering of VIRDO++ and w/o c_t a matter of the seed. Measured on
-the standard fidelity dataset (seed 1, its object module, 12 stage-2 epochs; validation and test
-trajectories, 128-grid Chamfer x1e3 of the filter's estimate): 3e4 0.43, 3e5 0.14 (rigid body 1.2); the
-residual |SDF| on the unscanned part 12e-3 -> 5e-3, on the scanned part 1.2e-3 -> 1.6e-3. The write-up is
-``docs/results/fidelity.md`` ("What limits VIRDO++ against w/o c_t"). Before: 3e3 -> 3e4 on the small set
-(measurements beside the preset)."""
+tool's true surface; on the rest only the minimum correction holds D, and the trained D drifted there (the
+estimate's |SDF| at true surface points 0.03-0.04 normalized units on the unscanned back of the tool's
+thicker parts, against 0.001-0.003 on the scanned face), which decided every run's estimate and made the
+ordering of VIRDO++ and w/o c_t a matter of the seed. Measured on the standard fidelity dataset (seed 1's
+object module, 12 stage-2 epochs, ``rig eval``): test estimation Chamfer x1e3 0.484 (the seed-1 run with
+3e4) -> 0.185, w/o c_t 0.339 -> 0.166, rigid body 1.404; held-out tools 0.603 -> 0.329 (rigid 2.451); the
+residual |SDF| on the unscanned part 11-14e-3 -> 4-6e-3, on the scanned part 0.8-2.9e-3 -> 1.3-3.4e-3. The
+write-up is in ``docs/results/fidelity.md`` ("What limits VIRDO++ against w/o c_t"). Before: 3e3 -> 3e4 on
+the small set (measurements beside the preset)."""
 
 
 @dataclass(frozen=True)
