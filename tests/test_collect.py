@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -408,6 +409,10 @@ def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tm
     cfg = sim_config(tmp_path)
     first = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "2", "--steps",
                  "3", "--out", str(out))  # fmt: skip
+    # read its output as it comes: a full pipe (64 KiB unread) would block the collect on its own prints
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(first.stdout), daemon=True)  # type: ignore[arg-type]
+    reader.start()
     try:
         session = _wait_file(out, "*_spatula_table_*")
         _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
@@ -417,7 +422,9 @@ def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tm
              "--episodes", "1", "--steps", "3", "--out", str(other_out)],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
-        output, _ = first.communicate(timeout=600)
+        first.wait(timeout=600)
+        reader.join(timeout=60)
+        output = "".join(lines)
     finally:
         if first.poll() is None:
             os.killpg(first.pid, signal.SIGKILL)
