@@ -264,6 +264,21 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
     )
 
 
+class _Output:
+    """A ``_cli`` process's output, read as it comes by a thread: a test that reads it only at the end would
+    leave the pipe to fill (64 KiB unread), and the child would block on its own prints."""
+
+    def __init__(self, p: subprocess.Popen) -> None:
+        self._lines: list[str] = []
+        self._reader = threading.Thread(target=lambda: self._lines.extend(p.stdout), daemon=True)  # type: ignore[arg-type]
+        self._reader.start()
+
+    def text(self, timeout: float = 60) -> str:
+        """Everything it printed (call once the process has ended)."""
+        self._reader.join(timeout)
+        return "".join(self._lines)
+
+
 def _wait_file(path_glob: Path, pattern: str, timeout: float = 240) -> Path:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -301,12 +316,14 @@ def test_sigint_finishes_the_step_and_closes_the_file(nominal_dir: Path, tmp_pat
         "--out",
         str(out),
     )
+    p_out = _Output(p)
     try:
         session = _wait_file(out, "*_spatula_table_*")
         f = _wait_file(session, "episode_0000.mcap")
         _wait_steps(f, 1)
         p.send_signal(signal.SIGINT)
-        output, _ = p.communicate(timeout=120)
+        p.wait(timeout=120)
+        output = p_out.text()
     finally:
         os.killpg(p.pid, signal.SIGKILL) if p.poll() is None else None
     assert "stopping after this step" in output
@@ -409,10 +426,7 @@ def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tm
     cfg = sim_config(tmp_path)
     first = _cli("collect", "--protocol", "spatula_table", "--rig", str(cfg), "--episodes", "2", "--steps",
                  "3", "--out", str(out))  # fmt: skip
-    # read its output as it comes: a full pipe (64 KiB unread) would block the collect on its own prints
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(first.stdout), daemon=True)  # type: ignore[arg-type]
-    reader.start()
+    first_out = _Output(first)
     try:
         session = _wait_file(out, "*_spatula_table_*")
         _wait_steps(_wait_file(session, "episode_0000.mcap"), 1)
@@ -423,8 +437,7 @@ def test_a_second_collect_is_refused_before_anything_moves(nominal_dir: Path, tm
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         first.wait(timeout=600)
-        reader.join(timeout=60)
-        output = "".join(lines)
+        output = first_out.text()
     finally:
         if first.poll() is None:
             os.killpg(first.pid, signal.SIGKILL)
@@ -459,12 +472,14 @@ def test_a_device_that_vanishes_mid_episode(nominal_dir: Path, tmp_path: Path) -
             "--out",
             str(out),
         )
+        p_out = _Output(p)
         try:
             session = _wait_file(out, "*_spatula_table_*")
             f = _wait_file(session, "episode_0000.mcap")
             _wait_steps(f, 1)
             os.killpg(up.pid, signal.SIGKILL)
-            output, _ = p.communicate(timeout=120)
+            p.wait(timeout=120)
+            output = p_out.text()
         finally:
             os.killpg(p.pid, signal.SIGKILL) if p.poll() is None else None
     finally:
