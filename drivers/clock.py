@@ -134,7 +134,7 @@ class DeviceClock:
         device = float(seq - base_seq) * self.period_ns
         last_seq = self._last_seq
         previous, new = self._follow(seq, host, float(host - base_host) - device)
-        ramp = min(max((seq - last_seq) / max(1, seq - last_seq), 0.0), 1.0)  # irrelevant if previous == new
+        ramp = 1.0 if seq > last_seq else 0.0  # the batch's share of the step (irrelevant if previous == new)
         out = base_host + int(np.round(device + previous + (new - previous) * ramp))
         if self._last_stamp is not None:
             out = max(out, self._last_stamp + 1)

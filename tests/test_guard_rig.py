@@ -177,11 +177,13 @@ def connected_client(cfg_path: Path, port: int) -> Iterator[Any]:
     session = bus.open_session(cfg, None, connect=[f"tcp/127.0.0.1:{port}"])
     try:
         client = RigClient(session, cfg)
-        watcher = bus.AliveWatcher(session, client.keys)
-        watcher.wait_for(["arm", "ft"], 30)
-        watcher.close()
-        yield client
-        client.close()
+        try:
+            watcher = bus.AliveWatcher(session, client.keys)
+            watcher.wait_for(["arm", "ft"], 30)
+            watcher.close()
+            yield client
+        finally:
+            client.close()
     finally:
         session.close()
 
