@@ -47,6 +47,8 @@ class WrenchBuffer:
         self._cond = threading.Condition()
         self.lost = 0
         self.last_sequence = 0
+        self._arrivals = 0  # samples added so far
+        self._last_arrival_ns = 0  # host time.time_ns() at which the latest sample arrived
 
     def add(self, t_ns: int, wrench: np.ndarray, seq: int, lost_before: int) -> None:
         with self._cond:
@@ -58,6 +60,8 @@ class WrenchBuffer:
                 self.lost += max(0, seq - self.last_sequence - 1)
             self.lost += lost_before
             self.last_sequence = seq
+            self._arrivals += 1
+            self._last_arrival_ns = time.time_ns()
             self._cond.notify_all()
 
     def latest(self) -> tuple[int, np.ndarray] | None:
@@ -67,16 +71,41 @@ class WrenchBuffer:
             i = (self._head - 1) % self._n
             return int(self._t[i]), self._w[i].copy()
 
-    def window(self, start_ns: int, end_ns: int, timeout_s: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
-        """Samples with ``start_ns <= t < end_ns``; waits until a sample at or after ``end_ns`` arrived."""
+    def window(
+        self, start_ns: int, end_ns: int, timeout_s: float = 5.0, max_wait_s: float = 30.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Samples with ``start_ns <= t < end_ns``; waits until a sample stamped at or after ``end_ns``
+        arrived.
+
+        Stamps are device time, so a stream that reaches this process late (a loaded host reading its
+        samples in a burst) still fills the window correctly: the wait goes on while samples keep arriving,
+        for up to ``max_wait_s``. It ends in :class:`~rig.errors.DeviceTimeoutError` when no sample at all
+        arrives for ``timeout_s`` (the stream stopped) or when the stream still lags after ``max_wait_s``;
+        the message says which, with the newest sample's arrival and stamp."""
         with self._cond:
-            if not self._cond.wait_for(
-                lambda: self._count and self._t[(self._head - 1) % self._n] >= end_ns, timeout=timeout_s
-            ):
-                raise DeviceTimeoutError(
-                    f"no F/T sample after {(end_ns - time.time_ns()) / 1e9:+.3f} s within {timeout_s:g} s: "
-                    "is the ft device streaming? (`rig devices`)"
-                )
+
+            def done() -> bool:
+                return bool(self._count) and self._t[(self._head - 1) % self._n] >= end_ns
+
+            give_up = time.monotonic() + max_wait_s
+            while not done():
+                seen = self._arrivals
+                left = give_up - time.monotonic()
+                if left <= 0:
+                    raise DeviceTimeoutError(
+                        f"the F/T stream lags: no sample stamped at or after the window's end within "
+                        f"{max_wait_s:g} s although samples kept arriving ({self._describe(end_ns)}); this "
+                        "process reads the stream too slowly (an overloaded machine?)"
+                    )
+                if not self._cond.wait_for(
+                    lambda seen=seen: done() or self._arrivals != seen, timeout=min(timeout_s, left)
+                ):
+                    if left <= timeout_s:
+                        continue  # the overall limit ran out first: reported as a lag above
+                    raise DeviceTimeoutError(
+                        f"no F/T sample arrived for {timeout_s:g} s while waiting for the window "
+                        f"({self._describe(end_ns)}): is the ft device streaming? (`rig devices`)"
+                    )
             idx = (self._head - self._count + np.arange(self._count)) % self._n
             t = self._t[idx]
             keep = (t >= start_ns) & (t < end_ns)
@@ -84,11 +113,17 @@ class WrenchBuffer:
             order = np.argsort(t, kind="stable")  # arrival order is not always time order
             return t[order], w[order]
 
-    def wait_after(self, t_ns: int, timeout_s: float) -> bool:
-        with self._cond:
-            return self._cond.wait_for(
-                lambda: self._count and self._t[(self._head - 1) % self._n] >= t_ns, timeout=timeout_s
-            )
+    def _describe(self, end_ns: int) -> str:
+        """Where the stream stands against ``end_ns``, for a timeout's message (call with the lock held)."""
+        now = time.time_ns()
+        if not self._count:
+            return f"the window ends {(end_ns - now) / 1e9:+.3f} s from now; no sample has arrived yet"
+        latest = int(self._t[(self._head - 1) % self._n])
+        return (
+            f"the window ends {(end_ns - now) / 1e9:+.3f} s from now; the newest sample arrived "
+            f"{(now - self._last_arrival_ns) / 1e9:.3f} s ago, stamped {(now - latest) / 1e9:.3f} s before "
+            f"now, sequence {self.last_sequence}; {self.lost} lost so far"
+        )
 
 
 class RigClient:
