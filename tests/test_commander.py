@@ -1,12 +1,9 @@
 """One commander per rig and who serves what: the arm node's claim, device hosts that name themselves and
 refuse to run a rig's devices twice, and the recorder's notice of a second publisher on a stream it records
-(another process, here a second Python process, publishing on the same key)."""
+(another process publishing on the same key: here a Zenoh session of its own)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import textwrap
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -156,60 +153,50 @@ def test_a_device_host_names_itself_and_refuses_to_run_the_rigs_devices_twice(tm
             third.start()
 
 
-PUBLISHER = textwrap.dedent(
-    """
-    import sys, threading, time
-    from rig import bus, messages as m
-    from rig.config import parse_config
-    from tests.support import minimal_raw_config
-    cfg = parse_config(minimal_raw_config())
-    session = bus.open_session(cfg, None, connect=[sys.argv[1]])
-    pub = bus.StreamPublisher(session, bus.Keys("test").stream("ft", "wrench"), m.WrenchSample)
-    deadline = time.monotonic() + 30
-    while not pub._pub.matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.01)
-    print(pub.source, flush=True)
-    # publish until the test has seen this publisher (a stream goes with DROP: on a loaded machine the first
-    # samples on a new link may be dropped, so a fixed burst of them might never arrive)
-    done = threading.Event()
-    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
-    while not done.wait(0.005):
-        pub.publish(m.WrenchSample())
-    """
-)
-
-
 def test_the_recorder_flags_a_second_publisher_on_a_stream(peers, rig_config, tmp_path: Path) -> None:
+    """A second publisher on a recorded stream, on a session of its own (another process to the recorder:
+    another Zenoh session id, so another source), is flagged in the live stats, the stats and ``rig info``."""
     device, _tool, keys = peers
-    # the recorder's session listens where the second process will connect (peers route nothing between
-    # the sessions they are connected to) and dials the device's
+    # the recorder's session listens where the second session connects (peers route nothing between the
+    # sessions they are connected to) and dials the device's
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     tool = bus.open_session(
         rig_config, None, listen=[endpoint], connect=list(rig_config.hosts["local"].listen)
     )
+    second = bus.open_session(rig_config, None, connect=[endpoint])
     with Recorder(tool, keys, tmp_path) as rec:
         ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
+        other_pub = bus.StreamPublisher(second, keys.stream("ft", "wrench"), m.WrenchSample)
         rec.start_episode(0)
-        for _ in range(50):
-            ft.publish(m.WrenchSample())
-        proc = subprocess.Popen(
-            [sys.executable, "-c", PUBLISHER, endpoint],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            cwd=Path(__file__).resolve().parent.parent,
-        )
+        # both publish until the recorder has noticed the second: a sample published before the recorder's
+        # subscription has reached the publisher's session goes nowhere (on a loaded machine that took long
+        # enough to lose a first burst of 50 in about 1 run in 20), and a stream goes with DROP
+        seen = threading.Event()
+
+        def publish() -> None:
+            while not seen.wait(0.005):
+                ft.publish(m.WrenchSample())
+                other_pub.publish(m.WrenchSample())
+
+        feeder = threading.Thread(target=publish, daemon=True)
+        feeder.start()
         try:
-            other = proc.stdout.readline().strip()  # type: ignore[union-attr]
-            assert rec.wait_seen({ft.key: 50}, 10)
-            for _ in range(400):  # the writer notices within its snapshot interval
+            for _ in range(1200):  # the writer notices within its snapshot interval
                 if rec.live().multiple_publishers:
                     break
                 threading.Event().wait(0.05)
-            assert rec.live().multiple_publishers == ("/ft/wrench",)
-            stats = rec.end_episode({ft.key: ft.last_sequence})
+            live = rec.live()
+            assert live.multiple_publishers == ("/ft/wrench",), (
+                f"two publishers were not seen in 60 s: they published {ft.last_sequence} and "
+                f"{other_pub.last_sequence} samples; the recorder saw {live.streams}"
+            )
         finally:
-            proc.communicate("", timeout=30)
+            seen.set()
+            feeder.join(10)
+        stats = rec.end_episode({ft.key: ft.last_sequence})
+    other = other_pub.source
+    other_pub.close()
+    second.close()
     tool.close()
     st = stats.streams["/ft/wrench"]
     assert set(st.publishers) == {ft.source, other} and "multiple_publishers" in stats.flags
