@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import shutil
 import socket
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rig import bus
 from rig import messages as m
+
+
+def wait_matched(pub: bus.StreamPublisher, timeout: float = 5.0) -> None:
+    """Wait until the publisher sees a subscriber (Zenoh's matching status), not a sleep: a sample
+    published before a new subscription has reached the publisher's session goes nowhere."""
+    deadline = time.monotonic() + timeout
+    while not pub._pub.matching_status.matching:
+        if time.monotonic() > deadline:
+            raise TimeoutError("no subscriber matched")
+        time.sleep(0.002)
 
 
 def free_port() -> int:

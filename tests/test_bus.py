@@ -14,17 +14,8 @@ from rig import messages as m
 from rig.cdr import encode, schema_of
 from rig.config import parse_config
 from rig.errors import BusError, BusTimeoutError, MessageError
-from tests.support import free_port, minimal_raw_config
+from tests.support import free_port, minimal_raw_config, wait_matched
 from tests.test_messages import samples
-
-
-def wait_matched(pub: bus.StreamPublisher, timeout: float = 5.0) -> None:
-    """Wait until the publisher sees a subscriber (Zenoh's matching status), not a sleep."""
-    deadline = time.monotonic() + timeout
-    while not pub._pub.matching_status.matching:
-        if time.monotonic() > deadline:
-            raise TimeoutError("no subscriber matched")
-        time.sleep(0.002)
 
 
 def test_session_config_defaults_are_loopback_and_quiet(rig_config) -> None:

@@ -22,7 +22,7 @@ from rig.collect import command_rig
 from rig.config import load_config, parse_config, repo_configs_dir
 from rig.errors import DeviceError
 from rig.recorder import Recorder
-from tests.support import free_port, minimal_raw_config
+from tests.support import free_port, minimal_raw_config, wait_matched
 
 
 def sim_cfg(tmp: Path, **hosts: list[str]):
@@ -168,31 +168,22 @@ def test_the_recorder_flags_a_second_publisher_on_a_stream(peers, rig_config, tm
         ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
         other_pub = bus.StreamPublisher(second, keys.stream("ft", "wrench"), m.WrenchSample)
         rec.start_episode(0)
-        # both publish until the recorder has noticed the second: a sample published before the recorder's
-        # subscription has reached the publisher's session goes nowhere (on a loaded machine that took long
-        # enough to lose a first burst of 50 in about 1 run in 20), and a stream goes with DROP
-        seen = threading.Event()
-
-        def publish() -> None:
-            while not seen.wait(0.005):
-                ft.publish(m.WrenchSample())
-                other_pub.publish(m.WrenchSample())
-
-        feeder = threading.Thread(target=publish, daemon=True)
-        feeder.start()
-        try:
-            for _ in range(1200):  # the writer notices within its snapshot interval
-                if rec.live().multiple_publishers:
-                    break
-                threading.Event().wait(0.05)
-            live = rec.live()
-            assert live.multiple_publishers == ("/ft/wrench",), (
-                f"two publishers were not seen in 60 s: they published {ft.last_sequence} and "
-                f"{other_pub.last_sequence} samples; the recorder saw {live.streams}"
-            )
-        finally:
-            seen.set()
-            feeder.join(10)
+        # a sample published before the recorder's subscription has reached its publisher's session goes
+        # nowhere: on a loaded machine that lost the device's first burst in about 1 run in 20
+        wait_matched(ft, 30.0)
+        wait_matched(other_pub, 30.0)
+        for _ in range(50):
+            ft.publish(m.WrenchSample())
+            other_pub.publish(m.WrenchSample())
+        for _ in range(1200):  # the writer notices within its snapshot interval
+            if rec.live().multiple_publishers:
+                break
+            threading.Event().wait(0.05)
+        live = rec.live()
+        assert live.multiple_publishers == ("/ft/wrench",), (
+            f"two publishers were not seen in 60 s: they published {ft.last_sequence} and "
+            f"{other_pub.last_sequence} samples; the recorder saw {live.streams}"
+        )
         stats = rec.end_episode({ft.key: ft.last_sequence})
     other = other_pub.source
     other_pub.close()

@@ -57,7 +57,7 @@ from rig.recording import (
     recover,
     resume_plan,
 )
-from tests.support import free_port, minimal_raw_config
+from tests.support import free_port, minimal_raw_config, wait_matched
 
 ROOT = Path(__file__).resolve().parents[1]
 WRENCH_KEY = "rig/t/ft/wrench"
@@ -287,7 +287,7 @@ def test_datagrams_lost_from_the_sim_box_are_sensor_loss_in_rig_info(peers, tmp_
     key = keys.stream("ft", "wrench")
     try:
         with Recorder(tool, keys, tmp_path) as rec:
-            _matched(node.publishers["wrench"])
+            wait_matched(node.publishers["wrench"])
             path = rec.start_episode(0)
             node.start()
             assert rec.wait_seen({key: 800}, 60.0), "the F/T node published fewer than 800 samples in 60 s"
@@ -413,14 +413,6 @@ def _recoverable(path: Path) -> int:
 
 
 # --- the Zenoh recorder ------------------------------------------------------------------------------------
-def _matched(pub: bus.StreamPublisher, timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pub._pub.matching_status.matching:
-        if time.monotonic() > deadline:
-            raise TimeoutError("no subscriber matched")
-        time.sleep(0.002)
-
-
 def test_recorder_records_an_episode_over_zenoh(peers, rig_config, tmp_path: Path) -> None:
     device, tool, keys = peers
     frames = static_frames_from_config(rig_config)
@@ -429,7 +421,7 @@ def test_recorder_records_an_episode_over_zenoh(peers, rig_config, tmp_path: Pat
         arm = bus.StreamPublisher(device, keys.stream("arm", "state"), m.ArmState)
         scanner = bus.StreamPublisher(device, keys.stream("scanner", "cloud"), m.PointCloud2)
         for p in (ft, arm, scanner):
-            _matched(p)
+            wait_matched(p)
         for _ in range(50):
             ft.publish(m.WrenchSample())
         assert rec.wait_seen({ft.key: 50}, 5.0)  # before the episode: seen, not recorded
@@ -473,7 +465,7 @@ def test_stop_handshake_waits_and_reports_a_lost_tail(peers, tmp_path: Path) -> 
     device, tool, keys = peers
     with Recorder(tool, keys, tmp_path) as rec:
         ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
-        _matched(ft)
+        wait_matched(ft)
         rec.start_episode(0)
         for _ in range(200):
             ft.publish(m.WrenchSample())
@@ -806,7 +798,7 @@ def test_a_refused_derived_message_is_reported_not_lost_silently(peers, tmp_path
     device, tool, keys = peers
     with Recorder(tool, keys, tmp_path) as rec:
         ft = bus.StreamPublisher(device, keys.stream("ft", "wrench"), m.WrenchSample)
-        _matched(ft)
+        wait_matched(ft)
         rec.start_episode(0)
         ft.publish(m.WrenchSample())
         assert rec.wait_seen({ft.key: 1}, 5.0)
@@ -823,7 +815,7 @@ def test_a_message_with_a_bad_envelope_is_counted_not_printed(peers, tmp_path: P
     key = keys.stream("ft", "wrench")
     with Recorder(tool, keys, tmp_path) as rec:
         ft = bus.StreamPublisher(device, key, m.WrenchSample)
-        _matched(ft)
+        wait_matched(ft)
         rec.start_episode(0)
         ft.publish(m.WrenchSample())
         device.put(key, encode(m.WrenchSample()), attachment=b"\x01\x02\x03")  # a foreign publisher
