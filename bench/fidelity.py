@@ -2,7 +2,7 @@
 baselines on the same data?
 
 Run: ``python bench/fidelity.py [--size small|standard|paper] [--seeds N] [--preset auto|cpu|paper|tiny]
-[--device cpu|cuda] [--data-root DIR] [--runs DIR]``
+[--device cpu|cuda] [--data-root DIR] [--runs DIR] [--regrasp MM DEG] [--collect-only]``
 
 1. **Records** a fixed, seeded dataset on the simulated rig with ``rig collect`` (nominal scans first, as
    collect does by itself), once: the dataset lives under ``--data-root`` in a folder named by the hash of
@@ -32,6 +32,13 @@ Sizes (the tools must bend: every one deflects at least 1 mm at 10 N, printed be
   twice the scanner's noise, so neither its signed-distance labels nor a mesh resolve it;
 - ``paper``: the paper's counts, 28 x 24 per training tool and 3 x 24 per held-out one (for a GPU or a long
   run).
+
+``--regrasp MM DEG`` records the dataset on a sim arm that grips each tool again before every trajectory,
+within +-MM along and +-DEG about each tool axis (the sim arm's ``regrasp_mm`` / ``regrasp_deg``; the
+nominal scans keep the catalogue's grasp). In the plain sim, the wrist pose and the wrench fix the bent
+shape, so the contact latent has nothing to add that the wrench does not say; a regrasp is a lab's
+everyday source of what only the cloud shows. The dataset gets a key (and folder name) of its own.
+``--collect-only`` records (or finds) the dataset and stops.
 
 ``--json FILE`` writes everything printed as JSON as well.
 """
@@ -134,10 +141,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _rig_config(port: int) -> dict[str, Any]:
-    """The default sim rig config, listening on ``port`` (so the benchmark never meets another sim rig)."""
+def _rig_config(port: int, regrasp: tuple[float, float] = (0.0, 0.0)) -> dict[str, Any]:
+    """The default sim rig config, listening on ``port`` (so the benchmark never meets another sim rig),
+    with the sim arm's regrasp range ``(mm, deg)`` when it is not zero."""
     raw = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
     raw["hosts"] = {name: {**h, "listen": [f"tcp/127.0.0.1:{port}"]} for name, h in raw["hosts"].items()}
+    if any(regrasp):
+        arm = next(d for d in raw["devices"].values() if d.get("kind") == "arm")
+        arm["regrasp_mm"], arm["regrasp_deg"] = float(regrasp[0]), float(regrasp[1])
     return raw
 
 
@@ -159,7 +170,7 @@ def _episode_seed(object_id: str) -> int:
     return int(hashlib.sha256(object_id.encode()).hexdigest()[:6], 16)
 
 
-def dataset_key(size_name: str, size: Size) -> str:
+def dataset_key(size_name: str, size: Size, regrasp: tuple[float, float] = (0.0, 0.0)) -> str:
     from drivers.sim.catalogue import get_object
 
     spec = {
@@ -167,6 +178,7 @@ def dataset_key(size_name: str, size: Size) -> str:
         "layout": asdict(size),
         "tools": {o: repr(get_object(o)) for o in size.train + size.held_out},
         "sources": _sources_hash(),
+        **({"regrasp": list(regrasp)} if any(regrasp) else {}),
     }
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -279,22 +291,26 @@ def _collect_object(
             _set_aside(recordings, obj, partial / "failed" / f"{obj}-{int(time.time())}")
 
 
-def ensure_dataset(size_name: str, size: Size, root: Path, say: Any = print) -> tuple[Path, float]:
+def ensure_dataset(
+    size_name: str, size: Size, root: Path, say: Any = print, regrasp: tuple[float, float] = (0.0, 0.0)
+) -> tuple[Path, float]:
     """The recorded dataset of ``size`` under ``root`` (recorded now unless cached); ``(folder, seconds)``.
 
     Until it is complete the dataset lives in a ``.partial`` folder, and a benchmark started again
     continues it: tools already collected are kept (:func:`_collect_object` says how failures are handled).
+    ``regrasp``: the sim arm's regrasp range (mm, deg) before each contact trajectory; 0 0 never regrasps.
     """
-    key = dataset_key(size_name, size)
-    final = root / f"fidelity-{size_name}-{key}"
+    key = dataset_key(size_name, size, regrasp)
+    name = size_name if not any(regrasp) else f"{size_name}-regrasp{regrasp[0]:g}mm{regrasp[1]:g}deg"
+    final = root / f"fidelity-{name}-{key}"
     if (final / "COMPLETE").is_file():
         say(f"dataset: reusing {final} (same content key)")
         return final, 0.0
-    partial = root / f".fidelity-{size_name}-{key}.partial"
+    partial = root / f".fidelity-{name}-{key}.partial"
     partial.mkdir(parents=True, exist_ok=True)
     recordings = partial / "recordings"
     cfg_path = partial / "rig.yaml"
-    cfg_path.write_text(yaml.safe_dump(_rig_config(_free_port()), sort_keys=False))
+    cfg_path.write_text(yaml.safe_dump(_rig_config(_free_port(), regrasp), sort_keys=False))
     log = partial / "collect.log"
     t0 = time.monotonic()
     plan = [(o, size.train_episodes) for o in size.train] + [
@@ -468,17 +484,35 @@ def main(argv: list[str] | None = None) -> int:
         help="a dataset folder a fidelity run recorded before (fidelity-<size>-<key>) to use as it is, "
         "also when the recording code changed since (its layout must be the size's)",
     )
+    ap.add_argument(
+        "--regrasp",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("MM", "DEG"),
+        help="the sim arm grips each tool again before every trajectory, within +-MM along and +-DEG about "
+        "each tool axis (default 0 0: never): data in which the wrench and the wrist pose alone do not "
+        "fix where the tool is, as in a lab that regrasps",
+    )
+    ap.add_argument("--collect-only", action="store_true", help="record (or find) the dataset and stop")
     args = ap.parse_args(argv)
+    regrasp = (float(args.regrasp[0]), float(args.regrasp[1]))
+    if min(regrasp) < 0:
+        ap.error(f"--regrasp needs two values >= 0 (mm, degrees), got {args.regrasp}")
     size = SIZES[args.size]
     preset = args.preset if args.preset != "auto" else ("paper" if args.device.startswith("cuda") else "cpu")
-    print(f"fidelity benchmark, size {args.size}, preset {preset}, {args.seeds} seed(s)")
+    grasp_note = f", regrasp +-{regrasp[0]:g} mm +-{regrasp[1]:g} deg" if any(regrasp) else ""
+    print(f"fidelity benchmark, size {args.size}{grasp_note}, preset {preset}, {args.seeds} seed(s)")
     print(describe(), flush=True)
     t_all = time.monotonic()
     deflection = check_flexible(size)
     if args.dataset is not None:
         data, t_collect = given_dataset(args.dataset, size), 0.0
     else:
-        data, t_collect = ensure_dataset(args.size, size, args.data_root)
+        data, t_collect = ensure_dataset(args.size, size, args.data_root, regrasp=regrasp)
+    if args.collect_only:
+        print(f"dataset: {data} ({t_collect:.0f} s)")
+        return 0
     results = []
     for seed in range(args.seeds):
         run = args.runs / f"{data.name}-{preset}-seed{seed}"
@@ -504,6 +538,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         doc = {
             "size": args.size,
+            "regrasp_mm_deg": list(regrasp),
             "preset": preset,
             "machine": describe(),
             "deflection_mm_at_10n": deflection,

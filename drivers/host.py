@@ -14,6 +14,7 @@ host holds, naming that process.
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import socket
 import time
@@ -82,10 +83,16 @@ class SimNode(DeviceNode):
         if req.surface not in surfaces:
             return bus.reply(req.request_id, "REFUSED", f"surface must be one of {sorted(surfaces)}")
         try:
-            self.world.mount(req.object_id, surfaces[req.surface]())
+            self.world.mount(req.object_id, surfaces[req.surface](), grasp=req.grasp)
         except (DeviceError, SimContactError) as err:
             return bus.reply(req.request_id, "REFUSED", str(err))
-        return bus.reply(req.request_id, "OK", f"mounted {req.object_id} over the {req.surface}")
+        how = ""
+        if self.world.grasp >= 0:
+            spec = self.world.world.spec
+            t_mm = ", ".join(f"{1e3 * v:.2f}" for v in spec.tool_translation)
+            rpy_deg = ", ".join(f"{math.degrees(v):.2f}" for v in spec.tool_rpy)
+            how = f" in grasp {self.world.grasp} (tool at [{t_mm}] mm, rpy [{rpy_deg}] deg, sensor frame)"
+        return bus.reply(req.request_id, "OK", f"mounted {req.object_id}{how} over the {req.surface}")
 
     def publish_truth(self, scan_sequence: int, truth: Any, stamp_ns: int) -> None:
         surface = m.PointCloud2.from_arrays(
@@ -255,8 +262,15 @@ class DeviceHost:
         first = next(
             (o.sim_model for o in self.cfg.objects.values() if o.kind == "spatula" and o.sim_model), None
         )
+        sim_arm = arm is not None and arm.backend == "sim"  # type: ignore[attr-defined]
+        regrasp = (arm.regrasp_mm, arm.regrasp_deg) if sim_arm else (0.0, 0.0)  # type: ignore[union-attr]
         self.world = SimWorldHost(
-            self.cfg.frames.sensor_to_wrist.matrix(), home, seed=self.seed, object_id=first or "spatula_1"
+            self.cfg.frames.sensor_to_wrist.matrix(),
+            home,
+            seed=self.seed,
+            object_id=first or "spatula_1",
+            regrasp_mm=regrasp[0],
+            regrasp_deg=regrasp[1],
         )
 
     def _make_node(self, name: str, dev: Any, sim_node: SimNode | None) -> DeviceNode:

@@ -252,12 +252,16 @@ class RigClient:
             raise DeviceError(f"ft/bias: {reply.message}")
         return int(reply.sequence)
 
-    def mount(self, object_id: str, surface: str = "table") -> None:
-        """Simulated rig only: put ``object_id`` in the gripper over ``surface``."""
+    def mount(self, object_id: str, surface: str = "table", grasp: int = -1) -> str:
+        """Simulated rig only: put ``object_id`` in the gripper over ``surface``, in the catalogue's grasp
+        (``grasp=-1``) or the rig's ``grasp``-th random one (:class:`rig.messages.MountRequest`). Returns
+        the sim's description of what it mounted."""
         # a cold solve of a slack chain takes seconds on a busy machine
-        reply = self._call("sim", "mount", m.MountRequest(object_id=object_id, surface=surface), 60.0)
+        request = m.MountRequest(object_id=object_id, surface=surface, grasp=grasp)
+        reply = self._call("sim", "mount", request, 60.0)
         if not reply.ok:
             raise DeviceError(f"sim/mount {object_id}: {reply.message}")
+        return reply.message
 
     def scan(self, timeout_s: float | None = None) -> CloudScan:
         """Trigger one scan and return its cloud with the wrist pose at scan time. ``timeout_s``: how long

@@ -31,6 +31,7 @@ import sys
 import threading
 import time
 import uuid
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -529,6 +530,7 @@ def _run_session(
     from rig.contract import (
         EPISODE_NOMINAL_EPISODE,
         EPISODE_NOMINAL_SHA256,
+        EPISODE_SIM_GRASP,
         EPISODE_SPLIT,
         EPISODE_SURFACE,
         META_LIVE,
@@ -611,6 +613,12 @@ def _run_session(
         for episode in range(start_index, n_episodes):
             monitor.clear()
             rng = np.random.default_rng([seed, episode])
+            grasp_meta: dict[str, str] = {}
+            if cfg.is_simulated and cfg.sim_regrasps and protocol.needs_contact:
+                # grip the tool again, differently for each (seed, episode); the arm is clear of the surface
+                # here (every protocol lifts the tool at the end of an episode)
+                draw = zlib.crc32(f"{seed}:{episode}".encode()) & 0x7FFFFFFF
+                grasp_meta[EPISODE_SIM_GRASP] = client.mount(object_id, protocol.surface, grasp=draw)
             recorder.start_episode(
                 episode,
                 {
@@ -619,6 +627,7 @@ def _run_session(
                     "episode": episode,
                     "seed": seed,
                     **episode_meta,
+                    **grasp_meta,
                 },
             )
             if run.live is not None:

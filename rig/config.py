@@ -199,6 +199,12 @@ class SimArmConfig(_Device):
     #: How far the simulated arm's own clock (its robot time, as libfranka's) runs from the host's, in parts
     #: per million (positive: fast); the arm node maps it to host time as it does a real arm's.
     clock_error_ppm: float = Field(0.0, ge=-10000, le=10000)
+    #: Grip the tool again before every contact trajectory, each time a little differently, as a lab does
+    #: that regrasps between trajectories: the grasp moves by up to +-regrasp_mm along each tool axis and
+    #: turns by up to +-regrasp_deg about each (seeded by the collect's seed and the episode). 0: never.
+    #: The nominal scan keeps the catalogue's grasp.
+    regrasp_mm: float = Field(0.0, ge=0, le=10)
+    regrasp_deg: float = Field(0.0, ge=0, le=5)
     home: TransformConfig = Field(
         default_factory=lambda: TransformConfig(
             translation=[0.5, 0.0, 0.35], rpy=[3.141592653589793, 0.0, 0.0]
@@ -554,6 +560,15 @@ class RigConfig(_Model):
     def is_simulated(self) -> bool:
         """True when every device uses the sim backend."""
         return bool(self.devices) and all(d.backend == "sim" for d in self.devices.values())  # type: ignore[attr-defined]
+
+    @property
+    def sim_regrasps(self) -> bool:
+        """True when the sim arm grips the tool again before each contact trajectory (``regrasp_mm`` or
+        ``regrasp_deg`` above 0)."""
+        return any(
+            d.kind == "arm" and d.backend == "sim" and (d.regrasp_mm > 0 or d.regrasp_deg > 0)  # type: ignore[attr-defined]
+            for d in self.devices.values()
+        )
 
 
 #: Entry-point group through which a simulated backend registers the object models it can mount

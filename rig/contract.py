@@ -67,6 +67,11 @@ EPISODE_NOMINAL_SHA256 = "nominal_sha256"
 EPISODE_NOMINAL_EPISODE = "nominal_episode"
 SESSION_NOMINAL = "nominal"
 
+#: Key of the ``episode`` record of a sim contact episode whose tool was gripped again before it (the sim
+#: arm's ``regrasp_mm`` / ``regrasp_deg``): the sim's description of the grasp (draw, tool pose in the sensor
+#: frame). Ground truth for analysis, never a training input: a real rig does not know it either.
+EPISODE_SIM_GRASP = "sim_grasp"
+
 # --- episode statuses (``episode_end.status``) -------------------------------------------------------------
 STATUS_COMPLETE = "complete"
 STATUS_ABORTED = "aborted"
@@ -124,6 +129,7 @@ __all__ = [
     "EPISODE_NOMINAL_EPISODE",
     "EPISODE_NOMINAL_SHA256",
     "EPISODE_RE",
+    "EPISODE_SIM_GRASP",
     "EPISODE_SPLIT",
     "EPISODE_SURFACE",
     "INTERRUPTED",

@@ -538,14 +538,19 @@ class CommandReply:
         return self.code == REPLY_CODES["OK"]
 
 
-@message("rig_msgs/msg/MountRequest", version=1)
+@message("rig_msgs/msg/MountRequest", version=2)
 @dataclass(slots=True)
 class MountRequest:
-    """Simulated rig only: put ``object_id`` in the gripper and set the environment (``table`` or ``wok``)."""
+    """Simulated rig only: put ``object_id`` in the gripper and set the environment (``table`` or ``wok``).
+
+    ``grasp``: -1 grips the tool as the sim catalogue says; ``k >= 0`` in the rig's ``k``-th random grasp
+    (the sim arm's ``regrasp_mm`` / ``regrasp_deg``; the catalogue's grasp when those are 0). Version 2
+    added it."""
 
     request_id: u32 = 0
     object_id: str = ""
     surface: str = "table"
+    grasp: i32 = -1
 
 
 #: ``StepRecord.flags`` entry of a step whose wrench window held fewer than 80 % of the samples the F/T

@@ -191,6 +191,31 @@ def test_same_seed_same_actions(nominal_dir: Path, tmp_path: Path) -> None:
     assert acts[0] == acts[1] and len(acts[0]) == 3
 
 
+def test_a_regrasping_sim_arm_grips_each_episode_again(nominal_dir: Path, tmp_path: Path) -> None:
+    """With regrasp on, each contact episode records the grasp the sim took (seeded by seed and episode);
+    the nominal scan keeps the catalogue's grasp, so the rigid baseline stays the catalogue's tool."""
+    out = with_nominal(nominal_dir, tmp_path)
+    cfg = sim_config(tmp_path)
+    raw = yaml.safe_load(cfg.read_text())
+    raw["devices"]["arm"].update(regrasp_mm=2.0, regrasp_deg=1.0)
+    cfg.write_text(yaml.safe_dump(raw))
+    a = collect("spatula_table", rig=cfg, episodes=2, steps=1, seed=3, out=out, progress=False, say=quiet)
+    b = collect("spatula_table", rig=cfg, episodes=1, steps=1, seed=3, out=out, progress=False, say=quiet)
+    assert not a.aborted and not b.aborted, (a.episodes, b.episodes)
+
+    def grasp(session: Path, episode: int) -> str:
+        meta = read_episode(session / f"episode_{episode:04d}.mcap").meta("episode")
+        assert meta is not None
+        return meta["sim_grasp"]
+
+    first, second = grasp(a.session_dir, 0), grasp(a.session_dir, 1)
+    assert first.startswith("mounted spatula_1 in grasp ") and " mm, rpy [" in first, first
+    assert first != second, "each episode is gripped again"
+    assert grasp(b.session_dir, 0) == first, "the same seed and episode give the same grasp"
+    nominal = next(out.glob("*nominal_scan*/episode_0000.mcap"))
+    assert "sim_grasp" not in (read_episode(nominal).meta("episode") or {})
+
+
 def test_force_limit_aborts_and_retracts(nominal_dir: Path, tmp_path: Path) -> None:
     out = with_nominal(nominal_dir, tmp_path)
     res = collect(

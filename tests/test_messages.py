@@ -47,6 +47,7 @@ def samples() -> list:
         m.BiasRequest(5),
         m.TriggerRequest(6, 2.5),
         m.MountRequest(8, "spatula_5", "wok"),
+        m.MountRequest(9, "spatula_7", "table", 2_000_000_000),
         m.CommandReply(6, m.CommandReply.REFUSED, "outside workspace: z=-0.1 < 0.0", pose, 42, m.Time(1, 2)),
         m.StepRecord(
             m.Header.now("wrist"),
@@ -154,7 +155,8 @@ def test_rig_schemas_carry_a_version_and_standard_ones_do_not() -> None:
     for t in m.ALL_MESSAGES:
         s = schema_of(t)
         if s.name.startswith("rig_msgs/"):
-            assert schema_version_in(s.text) == s.version == 1
+            # every rig schema starts at 1; MountRequest is at 2 since it gained ``grasp``
+            assert schema_version_in(s.text) == s.version == (2 if t is m.MountRequest else 1)
         else:
             assert s.version is None and schema_version_in(s.text) is None
 

@@ -9,14 +9,17 @@ gripper) and publishes ``rig/<rig>/sim/truth`` with the ground truth of every sc
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import threading
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.sim.catalogue import SPATULAS
+from drivers.sim.catalogue import SPATULAS, SpatulaSpec
 from drivers.sim.chain import ChainState, ChainWorld
-from drivers.sim.geometry import TriMesh
+from drivers.sim.geometry import TriMesh, make_transform, matrix_to_rpy, rpy_to_matrix
 from drivers.sim.spatula import SimContactError
 from drivers.sim.surfaces import Surface, Table
 from drivers.sim.world import GroundTruth, SimFrames, SpatulaWorld
@@ -130,8 +133,36 @@ class ChainSimWorld:
         )
 
 
+def _check_regrasp(regrasp_mm: float, regrasp_deg: float) -> None:
+    if not (math.isfinite(regrasp_mm) and math.isfinite(regrasp_deg)) or regrasp_mm < 0 or regrasp_deg < 0:
+        raise ValueError(f"regrasp ranges must be finite and >= 0, got {regrasp_mm} mm, {regrasp_deg} deg")
+
+
+def regrasped(spec: SpatulaSpec, regrasp_mm: float, regrasp_deg: float, seed: int, draw: int) -> SpatulaSpec:
+    """``spec`` gripped again: its grasp ``T_sensor_tool`` moved by a random offset in the tool's own frame.
+
+    The offset's translation is uniform within +-``regrasp_mm`` along each tool axis and its rotation
+    (roll, pitch, yaw about the tool axes) uniform within +-``regrasp_deg`` each, drawn from a generator
+    seeded by ``(seed, object id, draw)``: the same draw of the same tool is the same grasp in every run.
+    ``draw < 0`` or a zero range is the catalogue's grasp. This is what a lab's regrasp between
+    trajectories does: the model is told the wrist pose, not where in the gripper the tool now sits.
+    """
+    _check_regrasp(regrasp_mm, regrasp_deg)
+    if draw < 0 or (regrasp_mm == 0 and regrasp_deg == 0):
+        return spec
+    rng = np.random.default_rng([int(seed), zlib.crc32(spec.id.encode()), int(draw)])
+    t = rng.uniform(-1.0, 1.0, 3) * regrasp_mm * 1e-3
+    rpy = rng.uniform(-1.0, 1.0, 3) * math.radians(regrasp_deg)
+    T = spec.T_sensor_tool @ make_transform(rpy_to_matrix(*rpy), t)
+    return dataclasses.replace(spec, tool_translation=tuple(T[:3, 3]), tool_rpy=matrix_to_rpy(T[:3, :3]))
+
+
 class SimWorldHost:
-    """Thread-safe owner of the world state: mounted tool, wrist pose, last solution."""
+    """Thread-safe owner of the world state: mounted tool, wrist pose, last solution.
+
+    ``regrasp_mm`` / ``regrasp_deg``: the range of the random grasp a :meth:`mount` with ``grasp >= 0`` puts
+    the tool in (see :func:`regrasped`); 0 (the default) always grips it as the catalogue says.
+    """
 
     def __init__(
         self,
@@ -140,9 +171,15 @@ class SimWorldHost:
         seed: int = 0,
         surface: Surface | None = None,
         object_id: str = "spatula_1",
+        regrasp_mm: float = 0.0,
+        regrasp_deg: float = 0.0,
     ) -> None:
         self.frames = SimFrames(T_wrist_sensor=np.asarray(T_wrist_sensor, dtype=float))
         self.seed = seed
+        _check_regrasp(regrasp_mm, regrasp_deg)
+        self.regrasp = (float(regrasp_mm), float(regrasp_deg))
+        #: the grasp draw of the mounted tool (-1: the catalogue's grasp)
+        self.grasp = -1
         self.surface: Surface = surface if surface is not None else Table()
         self._lock = threading.RLock()
         self._pose = np.asarray(home if home is not None else DEFAULT_HOME, dtype=float).copy()
@@ -158,23 +195,30 @@ class SimWorldHost:
         self.mount(object_id)
 
     # --- tool --------------------------------------------------------------------------------------
-    def mount(self, object_id: str, surface: Surface | None = None) -> None:
+    def mount(self, object_id: str, surface: Surface | None = None, grasp: int = -1) -> None:
         """Put ``object_id`` in the gripper (and optionally change the environment surface).
 
-        Raises :class:`DeviceError` for an unknown object and :class:`SimContactError` when the tool cannot
-        be at the current wrist pose (move up first); the previous tool stays mounted then."""
+        ``grasp``: ``-1`` grips a spatula as the catalogue says; ``k >= 0`` grips it in the ``k``-th random
+        grasp of this rig's regrasp range (:func:`regrasped`; the catalogue's grasp when the range is 0).
+        The bike chain has one grasp. Raises :class:`DeviceError` for an unknown object and
+        :class:`SimContactError` when the tool cannot be at the current wrist pose (move up first); the
+        previous tool stays mounted then."""
         if object_id not in SPATULAS and object_id != CHAIN_ID:
             known = ", ".join([*sorted(SPATULAS), CHAIN_ID])
             raise DeviceError(f"the sim rig cannot mount {object_id!r}; it models: {known}")
+        if isinstance(grasp, bool) or not isinstance(grasp, int | np.integer):
+            raise DeviceError(f"grasp must be an integer (-1: the catalogue's grasp), got {grasp!r}")
         with self._lock:
             env = surface if surface is not None else self.surface
             world: SpatulaWorld | ChainSimWorld
             if object_id == CHAIN_ID:
                 world = ChainSimWorld(self.frames, self.seed, surface=env)
             else:
-                world = SpatulaWorld(object_id, surface=env, frames=self.frames, seed=self.seed)
+                spec = regrasped(SPATULAS[object_id], *self.regrasp, self.seed, int(grasp))
+                world = SpatulaWorld(spec, surface=env, frames=self.frames, seed=self.seed)
             world.solve(self._pose)
             self._world, self.surface = world, env
+            self.grasp = int(grasp) if object_id != CHAIN_ID else -1
             self._commit()
 
     @property
