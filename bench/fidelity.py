@@ -35,9 +35,10 @@ Sizes (the tools must bend: every one deflects at least 1 mm at 10 N, printed be
 
 ``--regrasp MM DEG`` records the dataset on a sim arm that grips each tool again before every trajectory,
 within +-MM along and +-DEG about each tool axis (the sim arm's ``regrasp_mm`` / ``regrasp_deg``; the
-nominal scans keep the catalogue's grasp). In the plain sim, the wrist pose and the wrench fix the bent
-shape, so the contact latent has nothing to add that the wrench does not say; a regrasp is a lab's
-everyday source of what only the cloud shows. The dataset gets a key (and folder name) of its own.
+nominal scans keep the catalogue's grasp). In the plain sim, the wrist pose and the wrench all but fix
+the bent shape, so the contact latent has little to add that the wrench does not say; a regrasp is a lab's
+everyday source of what only the cloud shows (``docs/results/fidelity.md``, "A regrasping arm"). The
+dataset gets a key (and folder name) of its own.
 ``--collect-only`` records (or finds) the dataset and stops.
 
 ``--json FILE`` writes everything printed as JSON as well.
@@ -497,8 +498,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--collect-only", action="store_true", help="record (or find) the dataset and stop")
     args = ap.parse_args(argv)
     regrasp = (float(args.regrasp[0]), float(args.regrasp[1]))
-    if min(regrasp) < 0:
-        ap.error(f"--regrasp needs two values >= 0 (mm, degrees), got {args.regrasp}")
+    if not (0 <= regrasp[0] <= 10 and 0 <= regrasp[1] <= 5):
+        ap.error(f"--regrasp needs MM in [0, 10] and DEG in [0, 5] (the sim arm's range), got {args.regrasp}")
     size = SIZES[args.size]
     preset = args.preset if args.preset != "auto" else ("paper" if args.device.startswith("cuda") else "cpu")
     grasp_note = f", regrasp +-{regrasp[0]:g} mm +-{regrasp[1]:g} deg" if any(regrasp) else ""
