@@ -258,19 +258,17 @@ class DeviceHost:
         from drivers.sim.host import SimWorldHost
 
         arm = next((d for d in self.cfg.devices.values() if d.kind == "arm"), None)  # type: ignore[attr-defined]
-        home = arm.home.matrix() if arm is not None and arm.backend == "sim" else None  # type: ignore[attr-defined]
+        sim_arm = arm if arm is not None and arm.backend == "sim" else None  # type: ignore[attr-defined]
         first = next(
             (o.sim_model for o in self.cfg.objects.values() if o.kind == "spatula" and o.sim_model), None
         )
-        sim_arm = arm is not None and arm.backend == "sim"  # type: ignore[attr-defined]
-        regrasp = (arm.regrasp_mm, arm.regrasp_deg) if sim_arm else (0.0, 0.0)  # type: ignore[union-attr]
         self.world = SimWorldHost(
             self.cfg.frames.sensor_to_wrist.matrix(),
-            home,
+            sim_arm.home.matrix() if sim_arm is not None else None,  # type: ignore[attr-defined]
             seed=self.seed,
             object_id=first or "spatula_1",
-            regrasp_mm=regrasp[0],
-            regrasp_deg=regrasp[1],
+            regrasp_mm=sim_arm.regrasp_mm if sim_arm is not None else 0.0,  # type: ignore[attr-defined]
+            regrasp_deg=sim_arm.regrasp_deg if sim_arm is not None else 0.0,  # type: ignore[attr-defined]
         )
 
     def _make_node(self, name: str, dev: Any, sim_node: SimNode | None) -> DeviceNode:
